@@ -316,30 +316,34 @@ class Flood(threading.Thread):
 
 
 #: Stroke centres, (di, dj) metres from the top's centre: a 9 x 9 grid, visited in a spread order.
-STROKE_PLACES = [((k % 9) * 2e-3 - 8e-3, (k // 9) * 2e-3 - 8e-3) for k in ((i * 29) % 81 for i in range(81))]
-
-
-def top_stroke(model, length: float, di: float, dj: float):
+def top_stroke(model, length: float, rng: np.random.Generator, tries: int = 64):
     """``(points, directions)`` of a straight stroke of ``length`` metres along j over the
-    model's top (largest k), centred ``(di, dj)`` metres from the middle, rays along -k;
-    ``None`` when fewer than two columns under it hold foreground."""
+    model's top (largest k), rays along -k, centred on a column drawn at random (``rng``)
+    among those that still hold foreground; ``None`` when ``tries`` draws found no stroke
+    with at least two foreground columns under it.
+
+    Drawing from the columns that are left (rather than from a fixed list of places) keeps
+    the cuts coming for as long as the model has a top: a cut empties the columns under
+    its stroke, so a fixed list runs dry after a few dozen cuts."""
     lo = model.voxels.min(axis=0)
     shape = model.voxels.max(axis=0) - lo + 1
     top = np.full(shape[:2], -1, dtype=np.int64)
     ijk = model.voxels - lo
     np.maximum.at(top, (ijk[:, 0], ijk[:, 1]), ijk[:, 2])
+    columns = np.argwhere(top >= 0)
     sp = model.spacing
-    centre = model.voxels.mean(axis=0) - lo
     n = max(2, int(np.ceil(length / (2 * sp[1]))) + 1)
-    js = centre[1] + dj / sp[1] + np.linspace(-length / 2, length / 2, n) / sp[1]
-    i = int(round(centre[0] + di / sp[0]))
-    points = [[i, j, top[i, int(round(j))] + 0.6] for j in js
-              if 0 <= i < shape[0] and 0 <= round(j) < shape[1] and top[i, int(round(j))] >= 0]
-    if len(points) < 2:
-        return None
-    at = np.asarray(points, dtype=np.float64) + lo
-    model_points = model.origin + (at * sp) @ model.direction.T
-    return model_points, np.tile(-model.direction[:, 2], (len(points), 1))
+    offsets = np.linspace(-length / 2, length / 2, n) / sp[1]
+    for _ in range(tries if columns.size else 0):
+        i, j0 = columns[rng.integers(len(columns))]
+        js = np.rint(j0 + offsets).astype(np.int64)
+        js = js[(js >= 0) & (js < shape[1])]
+        points = [[i, j, top[i, j] + 0.6] for j in js if top[i, j] >= 0]
+        if len(points) >= 2:
+            at = np.asarray(points, dtype=np.float64) + lo
+            model_points = model.origin + (at * sp) @ model.direction.T
+            return model_points, np.tile(-model.direction[:, 2], (len(points), 1))
+    return None
 
 
 def _rss(processes: dict[str, subprocess.Popen]) -> dict[str, int]:
@@ -372,7 +376,7 @@ def main() -> int:
            "PYTHONPATH": os.pathsep.join(str(ROOT / p) for p in ("dual_model_builder", "dual_model_sim",
                                                                   "touch_bridge", "msgs_py"))}
     nodes = NodeSet(["builder", "sim", "bridge"], env=env, stop_timeout_s=5.0,
-                    overrides={"builder": {"particles": args.particles},
+                    overrides={"builder": {"particles": args.particles, "state_dir": tempfile.mkdtemp(prefix="palpate-soak-")},
                                # pins and cut state of this run stay in a throw-away folder
                                "sim": {"rate_hz": args.rate_hz, "state_dir": tempfile.mkdtemp(prefix="palpate-soak-")},
                                "bridge": {"port": 0, "rerun": "none"}})
@@ -409,28 +413,20 @@ def main() -> int:
         rss_samples: list[tuple[float, dict[str, int]]] = []
         cuts_sent, next_cut, next_rss = 0, soak_start + args.cut_every_s, soak_start
         cut_times: list[float] = []
-        cut_attempts = 0
+        stroke_rng = np.random.default_rng(7)
         strokes_exhausted = False
         rss_base = None
         while time.monotonic() - soak_start < soak_s:
             probe.spin_for(0.05)
             now = time.monotonic()
             if now >= next_cut and probe.model is not None and not strokes_exhausted:
-                # A fresh place each time (a cut can empty the columns under its stroke).
-                for _ in range(len(STROKE_PLACES)):
-                    di, dj = STROKE_PLACES[cut_attempts % len(STROKE_PLACES)]
-                    cut_attempts += 1
-                    stroke = top_stroke(probe.model, 0.01, di, dj)
-                    if stroke is None:
-                        continue
+                stroke = top_stroke(probe.model, 0.01, stroke_rng)
+                if stroke is None:
+                    strokes_exhausted = True  # the model has no top left to cut
+                else:
                     probe.cut_pub.publish(codecs.cut_to_msg(*stroke))
                     cuts_sent += 1
                     cut_times.append(now - soak_start)
-                    break
-                else:
-                    # No place has foreground under it any more: stop looking (the search
-                    # would keep this loop from spinning, and the probe would drop frames).
-                    strokes_exhausted = True
                 next_cut += args.cut_every_s
             if now >= next_rss:
                 sample = _rss(nodes.processes)

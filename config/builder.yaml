@@ -12,6 +12,7 @@ palpate_builder:
     seed: 0                 # random tie-breaking (and the phantom's jitter)
     phantom_scale: 1.0      # phantom grid relative to 256 x 256 x 70, 0.2..4 (2.0 = paper scale)
     output_path: ""         # also save the model here; a file saved with the same inputs is republished, not rebuilt
-    state_dir: ""           # cut history (and the cut model) live here; "" = beside output_path, or none
+    # state_dir: folder of the cut history, the cut model and the undo stack (one set per node and
+    #   base model), default $XDG_STATE_HOME/palpate or ~/.local/state/palpate; "" = beside output_path, or none
     cut_radius_mm: 2.0      # brush radius of a cut [mm]
     diagnostics_period_s: 0.5

@@ -31,6 +31,15 @@ def data_file(relative: str) -> Path:
     return path
 
 
+@pytest.fixture(autouse=True)
+def own_state_home(monkeypatch, tmp_path_factory) -> Path:
+    """Each test its own ``XDG_STATE_HOME``: nodes that keep state there by default (the
+    sim's pins, the builder's cut history) must not find another test's."""
+    home = tmp_path_factory.mktemp("state-home")
+    monkeypatch.setenv("XDG_STATE_HOME", str(home))
+    return home
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)

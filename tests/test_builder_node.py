@@ -114,9 +114,9 @@ class RecordingSession:
 
     instances: list["RecordingSession"] = []
 
-    def __init__(self, base_model, *, history_path=None):
+    def __init__(self, base_model, *, history_path=None, keep_models=8, spill_dir=None):
         self.history = [base_model]
-        self.history_path = history_path
+        self.history_path, self.spill_dir = history_path, spill_dir
         self.strokes = []
         RecordingSession.instances.append(self)
 
@@ -188,7 +188,8 @@ def test_cut_queued_during_build_applied_published_and_undone(ros, blob_file, re
     assert cut.version != base.version
     np.testing.assert_allclose(cut.particles, base.particles + [1e-3, 0, 0])
     session = recording_session.instances[0]
-    assert session.history_path == tmp_path / "state" / "cut_history.json"
+    assert session.history_path == tmp_path / "state" / f"palpate_builder-cuts-{base.version:08x}.json"
+    assert session.spill_dir == tmp_path / "state" / f"palpate_builder-cuts-{base.version:08x}.json.undo"
     assert builder._bad.counts == {"malformed_cut": 1}
 
     client = ros.node.create_client(Trigger, names.private_service(names.BUILDER_NODE, names.UNDO_CUT))
@@ -256,7 +257,7 @@ def test_real_cut_opens_the_wall_undo_and_restart_restores(ros, hollow_file, tmp
     cut = codecs.model_from_msg(models.last)
     assert cut.voxels.shape[0] < base.voxels.shape[0]  # the rays removed wall voxels
     assert builder._cut_counts["failed"] == 1 and builder._cut_counts["applied"] == 1
-    assert (state / "cut_history.json").is_file()
+    assert (state / f"palpate_builder-cuts-{base.version:08x}.json").is_file()
 
     # A restarted builder with the same state comes back with the cut model.
     ros.executor.remove_node(builder)
@@ -287,3 +288,13 @@ def test_every_builder_parameter_is_documented(ros, tmp_path):
         if descriptor.type in (ParameterType.PARAMETER_INTEGER, ParameterType.PARAMETER_DOUBLE):
             assert descriptor.integer_range or descriptor.floating_point_range, name
     ros.spin_until(lambda: not builder.building, timeout_s=30.0, what="the failed build")
+
+
+def test_state_dir_defaults_to_the_users_state_folder(ros, tmp_path, own_state_home):
+    # config/builder.yaml leaves state_dir out, so the default follows the environment.
+    builder = make_builder(ros, tmp_path / "missing.npz")
+    assert builder.params.state_dir == str(own_state_home / "palpate")
+    assert builder.history_path(0xABC) == own_state_home / "palpate" / "palpate_builder-cuts-00000abc.json"
+    off = make_builder(ros, tmp_path / "missing.npz", state_dir="")
+    assert off.history_path(0xABC) is None
+    ros.spin_until(lambda: not builder.building and not off.building, timeout_s=30.0, what="the failed builds")

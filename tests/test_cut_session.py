@@ -115,3 +115,63 @@ def test_keep_models_must_be_positive(base):
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match="keep_models"):
             CutSession(base, keep_models=bad)
+
+
+def _no_more_cuts(monkeypatch):
+    """From here on a replay would fail the test: undo must read spilled models."""
+    import dual_model_builder.cut_session as cut_session
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a cut was replayed; the spilled model should have been read")
+
+    monkeypatch.setattr(cut_session, "cut_model", refuse)
+
+
+def test_spilled_undo_stack_is_read_back_not_replayed(base, tmp_path, monkeypatch):
+    spill = tmp_path / "undo"
+    session = CutSession(base, keep_models=1, spill_dir=spill)
+    versions = [base.version]
+    for dy in (-6.0, -3.0, 0.0, 3.0):
+        session.apply(_stroke(dy), radius=1e-3)
+        versions.append(session.model.version)
+        assert session.models_in_memory <= 2
+    # Cuts 1..3 were let go from memory and written to the spill folder, each its own file.
+    assert sorted(p.name for p in spill.glob("*.npz")) == ["00001.npz", "00002.npz", "00003.npz"]
+    assert [model_file.load(spill / f"{i:05d}.npz").version for i in (1, 2, 3)] == versions[1:4]
+    _no_more_cuts(monkeypatch)
+    assert session.undo().version == versions[3]
+    assert not (spill / "00004.npz").exists() and (spill / "00003.npz").exists()
+    assert session.undo().version == versions[2]
+    assert not (spill / "00003.npz").exists(), "an undone position's file is removed"
+    assert session.undo().version == versions[1]
+    assert session.undo() is base
+    assert not list(spill.glob("*.npz"))
+
+
+def test_a_damaged_spilled_model_is_replayed_instead(base, tmp_path):
+    spill = tmp_path / "undo"
+    session = CutSession(base, keep_models=1, spill_dir=spill)
+    versions = [base.version]
+    for dy in (-6.0, -3.0, 0.0):
+        session.apply(_stroke(dy), radius=1e-3)
+        versions.append(session.model.version)
+    (spill / "00002.npz").write_bytes(b"not a model")
+    assert session.undo().version == versions[2]       # replayed from the spilled cut 1
+    (spill / "00001.npz").write_bytes(model_file.to_bytes(base))  # a whole file, wrong version
+    assert session.undo().version == versions[1]       # replayed from the base
+    assert session.undo() is base
+
+
+def test_a_restored_session_undoes_from_the_spilled_stack(base, tmp_path, monkeypatch):
+    path, spill = tmp_path / "cuts.json", tmp_path / "cuts.json.undo"
+    session = CutSession(base, history_path=path, keep_models=1, spill_dir=spill)
+    versions = [base.version]
+    for dy in (-6.0, -3.0, 0.0):
+        session.apply(_stroke(dy), radius=1e-3)
+        versions.append(session.model.version)
+    (spill / "00007.npz").write_bytes(b"left over from a longer stack")
+    _no_more_cuts(monkeypatch)
+    again = CutSession(base, history_path=path, keep_models=1, spill_dir=spill)
+    assert again.model.version == versions[3] and "restored" in again.restored
+    assert not (spill / "00007.npz").exists(), "files beyond the restored stack are removed"
+    assert [again.undo().version for _ in range(3)] == versions[2::-1]

@@ -43,7 +43,8 @@ def test_overrides_reach_the_right_nodes(tmp_path):
     volume = tmp_path / "v.nii.gz"
     out = overrides_for(_args(input=str(volume), labels=[205, 420], particles=500, rerun_every=2),
                         "save", str(tmp_path / "d.rrd"))
-    assert out["builder"] == {"input_path": str(volume), "labels": [205, 420], "particles": 500}
+    # state_dir "": each demo starts uncut, not from the last demo's saved cuts.
+    assert out["builder"] == {"state_dir": "", "input_path": str(volume), "labels": [205, 420], "particles": 500}
     bridge = out["bridge"]
     assert bridge["rerun"] == "save" and bridge["rerun_save_path"].endswith("d.rrd")
     assert bridge["script_path"].endswith("demo_strokes.yaml") and bridge["rerun_every"] == 2

@@ -187,7 +187,7 @@ def test_sim_crash_restart_comes_back_with_the_cut_model(ros, hollow_file, tmp_p
         start = len(watch.poses)
         ros.spin_until(lambda: len(watch.poses) > start + 3, timeout_s=60.0, what="poses of the restarted sim")
         assert set(watch.poses.versions[start:]) == {cut}, "the restarted sim starts on the cut model"
-        assert (tmp_path / "state" / "cut_history.json").is_file()
+        assert (tmp_path / "state" / f"palpate_builder-cuts-{base:08x}.json").is_file()
     finally:
         _stopped(sim, builder)
 

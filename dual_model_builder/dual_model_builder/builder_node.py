@@ -12,8 +12,9 @@
   publishes each new version; ``~/undo_cut`` (``std_srvs/Trigger``) queues an undo.  A cut
   that arrives during a build or another cut waits in the queue; none is dropped
   silently (a full queue refuses it with a log line and a diagnostics count).  With
-  ``state_dir`` (or ``output_path``) set, the cut history is saved there and a restarted
-  node comes back with the same cut model.
+  ``state_dir`` (default ``$XDG_STATE_HOME/palpate``; or beside ``output_path``) the cut
+  history and the undo stack are saved there and a restarted node comes back with the
+  same cut model.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from dual_model_builder import model_file
 from dual_model_builder.model_file import DualModel
 from msgs_py import codecs, diagnostics, names, qos
 from msgs_py.diagnostics import Level
+from msgs_py.state import default_state_dir, file_stem
 
 REDUCERS = ("shortest", "quadric")
 GRAPH_METHODS = ("matching", "greedy")
@@ -130,8 +132,9 @@ class BuilderNode(Node):
         self.declare_parameter("output_path", "", _descriptor(
             "Also save the model here (.npz); a file saved with the same parameters is republished, not rebuilt",
             string))
-        self.declare_parameter("state_dir", "", _descriptor(
-            "Folder for the cut history (restored at start); empty = beside output_path, or not saved",
+        self.declare_parameter("state_dir", default_state_dir(), _descriptor(
+            "Folder for the cut history and undo stack (restored at start), one history per node and "
+            "base model; default $XDG_STATE_HOME/palpate; empty = beside output_path, or not saved",
             string))
         self.declare_parameter("cut_radius_mm", 2.0, _descriptor(
             "Brush radius of a cut [mm]", double, low=0.0, high=50.0))
@@ -236,30 +239,40 @@ class BuilderNode(Node):
 
     # ------------------------------------------------------------------ cuts (worker thread)
 
-    def history_path(self) -> Path | None:
-        """Where the cut history is saved: ``state_dir``, else beside ``output_path``, else nowhere."""
+    def history_path(self, base_version: int) -> Path | None:
+        """Where the cut history of the base model ``base_version`` is saved:
+        ``<state_dir>/<node>-cuts-<version>.json``, else beside ``output_path``, else nowhere."""
         if self.params.state_dir:
-            return Path(self.params.state_dir).expanduser() / "cut_history.json"
+            name = f"{file_stem(self.get_fully_qualified_name())}-cuts-{base_version:08x}.json"
+            return Path(self.params.state_dir).expanduser() / name
         if self.params.output_path:
             out = Path(self.params.output_path).expanduser()
             return out.with_name(out.stem + ".cuts.json")
         return None
 
     def _open_session(self, model: DualModel) -> DualModel:
-        """Wrap the built model in a cut session (restoring a saved history); the current model."""
+        """Wrap the built model in a cut session (restoring a saved history); the current model.
+
+        With a history on disk the undo stack is spilled beside it (``<history>.undo/``), so
+        only the base and the current model stay in memory however many cuts are made."""
         try:
             from dual_model_builder.cut_session import CutSession
         except ImportError as error:
             self.get_logger().warning(f"cuts are unavailable: {error}")
             return model
-        history = self.history_path()
+        history = self.history_path(model.version)
+        disk = {}
         if history is not None:
-            history.parent.mkdir(parents=True, exist_ok=True)
+            disk = {"history_path": history, "keep_models": 1,
+                    "spill_dir": history.with_name(history.name + ".undo")}
         try:
-            self._session = CutSession(model, history_path=history)
-        except ValueError as error:
+            if history is not None:
+                history.parent.mkdir(parents=True, exist_ok=True)
+            self._session = CutSession(model, **disk)
+        except (OSError, ValueError) as error:
             # An unreadable history must not cost the model: start uncut, keep the file.
-            self.get_logger().error(f"cut history {history} not restored: {error}; starting uncut")
+            self.get_logger().error(f"cut history {history} not restored: {error}; starting uncut, "
+                                    "cuts are not saved")
             self._session = CutSession(model)
         current = self._session.model
         restored = getattr(self._session, "restored", "")

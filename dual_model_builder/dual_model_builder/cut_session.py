@@ -3,9 +3,12 @@
 ``CutSession(base)`` keeps the stack of models (base, after cut 1, after cut 2, ...),
 so ``undo()`` returns the exact earlier model (same content, same version).  Only the
 base and the last ``keep_models`` models stay in memory (a session cut every few
-seconds for hours must not grow without bound); an undo past them re-derives the
-model by replaying the recorded cuts from the nearest model still held (cuts are
-deterministic, and the replayed version is checked against the recorded one).  With a
+seconds for hours must not grow without bound).  With a ``spill_dir`` the models let
+go are written there (one ``.npz`` per stack position) and an undo reads them back;
+without one, or when a file is missing or does not hold the recorded version, an undo
+re-derives the model by replaying the recorded cuts from the nearest model held or
+spilled (cuts are deterministic, and the replayed version is checked against the
+recorded one).  With a
 ``history_path`` the stack's cuts are saved as JSON beside the current cut model
 (``<history>.model.npz``); a session created again with the same base model and path
 comes back with the same cut model: it loads the saved model when its version matches
@@ -47,12 +50,17 @@ class CutSession:
     incremental : bool
         Passed to :func:`cut.cut_model`.
     keep_models : int
-        Cut models held in memory besides the base (>= 1); older ones are replayed
-        on undo.
+        Cut models held in memory besides the base (>= 1); older ones are read back
+        from ``spill_dir`` or replayed on undo.
+    spill_dir : path, optional
+        Folder for the models let go from memory (created when first needed); files
+        left there by an earlier session for the same stack positions are used when
+        they hold the recorded versions, and removed when they no longer belong.
     """
 
     def __init__(self, base_model: DualModel, *, history_path: str | os.PathLike | None = None,
-                 incremental: bool = True, keep_models: int = DEFAULT_KEEP_MODELS) -> None:
+                 incremental: bool = True, keep_models: int = DEFAULT_KEEP_MODELS,
+                 spill_dir: str | os.PathLike | None = None) -> None:
         if not isinstance(base_model, DualModel):
             raise ValueError(f"base_model must be a DualModel, got {type(base_model).__name__}")
         if isinstance(keep_models, bool) or not isinstance(keep_models, int) or keep_models < 1:
@@ -63,9 +71,11 @@ class CutSession:
         self._cuts: list[dict[str, Any]] = []
         self._incremental = bool(incremental)
         self.history_path = None if history_path is None else Path(history_path)
+        self.spill_dir = None if spill_dir is None else Path(spill_dir)
         self.restored = ""
         if self.history_path is not None and self.history_path.is_file():
             self.restored = self._restore()
+        self._drop_spilled(above=len(self._cuts))
 
     # ------------------------------------------------------------------ state
     @property
@@ -115,6 +125,7 @@ class CutSession:
             raise ValueError("cut session: nothing to undo (the model is uncut)")
         self._models.pop()
         self._cuts.pop()
+        self._drop_spilled(above=len(self._cuts))
         if self.history_path is not None:
             self.save()
         return self.model
@@ -187,13 +198,53 @@ class CutSession:
         self._cuts.append(entry)
         # Let go of the oldest cut model beyond the newest ``keep_models`` (never the base).
         evict = len(self._models) - 1 - self._keep
-        if evict >= 1:
+        if evict >= 1 and self._models[evict] is not None:
+            if self.spill_dir is not None:
+                self._spill(evict, self._models[evict])
             self._models[evict] = None
 
+    # ------------------------------------------------------------------ spill
+    def _spill_path(self, index: int) -> Path:
+        assert self.spill_dir is not None
+        return self.spill_dir / f"{index:05d}.npz"
+
+    def _spill(self, index: int, model: DualModel) -> None:
+        path = self._spill_path(index)
+        try:
+            self.spill_dir.mkdir(parents=True, exist_ok=True)
+            model_file.save(model, path)
+        except OSError:
+            path.unlink(missing_ok=True)  # not spilled: an undo replays it instead
+
+    def _unspill(self, index: int) -> DualModel | None:
+        """The spilled model after ``index`` cuts, if its file holds the recorded version."""
+        if self.spill_dir is None or index < 1:
+            return None
+        path = self._spill_path(index)
+        if not path.is_file():
+            return None
+        try:
+            model = model_file.load(path)
+        except (OSError, ValueError):
+            return None
+        return model if model.version == int(self._cuts[index - 1].get("version", -1)) else None
+
+    def _drop_spilled(self, *, above: int) -> None:
+        """Remove spilled models of stack positions beyond ``above`` cuts."""
+        if self.spill_dir is None or not self.spill_dir.is_dir():
+            return
+        for path in self.spill_dir.glob("*.npz"):
+            if not path.stem.isdigit() or int(path.stem) > above:
+                path.unlink(missing_ok=True)
+
     def _rederive(self, index: int) -> DualModel:
-        """The model after ``index`` cuts, replayed from the nearest model still held."""
-        start = max(i for i in range(index + 1) if self._models[i] is not None)
-        model = self._models[start]
+        """The model after ``index`` cuts: read back from ``spill_dir``, or replayed from
+        the nearest model held or spilled."""
+        start, model = index, None
+        while model is None:
+            model = self._models[start] if self._models[start] is not None else self._unspill(start)
+            if model is None:
+                start -= 1
         for i in range(start + 1, index + 1):
             model = self._cut(model, self._cuts[i - 1])
             recorded = int(self._cuts[i - 1].get("version", 0))

@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import sys
 import threading
 import time
@@ -44,6 +43,7 @@ from dual_model_sim.params import SolverParams
 from msgs_py import codecs, diagnostics, names, qos
 from msgs_py.codecs import TouchEvent
 from msgs_py.diagnostics import BadInputLog, Level
+from msgs_py.state import default_state_dir, file_stem
 
 SOLVER_PREFIX = "solver."
 _RATE_WINDOW_S = 2.0
@@ -52,18 +52,6 @@ PIN_WRITE_INTERVAL_S = 0.5
 #: Largest pins file read back [bytes] (a pin is ~150 bytes of JSON).
 MAX_PINS_FILE_BYTES = 4 * 2**20
 PINS_FORMAT = 1
-
-
-def default_state_dir() -> str:
-    """``$XDG_STATE_HOME/palpate``, or ``~/.local/state/palpate`` (XDG base directories)."""
-    base = os.environ.get("XDG_STATE_HOME", "")
-    if not os.path.isabs(base):  # the spec says: ignore a relative value
-        base = os.path.join(os.path.expanduser("~"), ".local", "state")
-    return os.path.join(base, "palpate")
-
-
-def _safe_name(text: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_" else "_" for c in text) or "sim"
 
 
 def pins_to_json(version: int, pins: dict[str, tuple[np.ndarray, np.ndarray]]) -> bytes:
@@ -565,7 +553,7 @@ class SimNode(Node):
     def _pins_path(self, version: int) -> Path | None:
         if self._state_dir is None:
             return None
-        return self._state_dir / f"{_safe_name(self.get_fully_qualified_name().strip('/'))}-pins-{version}.json"
+        return self._state_dir / f"{file_stem(self.get_fully_qualified_name())}-pins-{version}.json"
 
     def _pin_records(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         pins = getattr(self._sim, "pins", {}) if self._sim is not None else {}

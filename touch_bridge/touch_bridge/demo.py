@@ -95,7 +95,9 @@ def _port_free(port: int) -> bool:
 
 def overrides_for(args: argparse.Namespace, mode: str, save_path: str | None) -> dict[str, dict[str, Any]]:
     """Parameter overrides of the three nodes."""
-    builder: dict[str, Any] = {}
+    # Each demo starts from the uncut model: its script cuts, and a cut history kept from
+    # the last demo would be restored (a user's builder keeps it in $XDG_STATE_HOME/palpate).
+    builder: dict[str, Any] = {"state_dir": ""}
     if args.input:
         builder["input_path"] = str(Path(args.input).expanduser().resolve())
     if args.labels:
