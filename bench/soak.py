@@ -75,6 +75,8 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--flood-hz", type=float, default=1000.0)
     parser.add_argument("--rate-hz", type=float, default=60.0)
     parser.add_argument("--particles", type=int, default=2100)
+    parser.add_argument("--step-clock", choices=("timer", "thread"), default=None,
+                        help="the sim's step_clock (default: the sim's own default)")
     parser.add_argument("--out", type=Path, default=RESULTS / "soak.json")
     args = parser.parse_args()
     args.minutes = args.minutes if args.minutes is not None else (1.0 if args.quick else 10.0)
@@ -378,7 +380,8 @@ def main() -> int:
     nodes = NodeSet(["builder", "sim", "bridge"], env=env, stop_timeout_s=5.0,
                     overrides={"builder": {"particles": args.particles, "state_dir": tempfile.mkdtemp(prefix="palpate-soak-")},
                                # pins and cut state of this run stay in a throw-away folder
-                               "sim": {"rate_hz": args.rate_hz, "state_dir": tempfile.mkdtemp(prefix="palpate-soak-")},
+                               "sim": {"rate_hz": args.rate_hz, "state_dir": tempfile.mkdtemp(prefix="palpate-soak-"),
+                                       **({"step_clock": args.step_clock} if args.step_clock else {})},
                                "bridge": {"port": 0, "rerun": "none"}})
     probe = Probe(domain)
     result: dict = {"machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
@@ -476,6 +479,38 @@ def main() -> int:
                "max_gap_ms": 1e3 * float(np.max(np.diff(st))) if st.size > 1 else float("nan")}
         row["jitter_ratio"] = row["stamp_jitter_p99_ms"] / row["sleep_loop_jitter_p99_ms"]
         rows.append(row)
+    # The soak cut into windows (a minute each): the sim's p99 against the bare loop's in the
+    # same minute, so one noisy minute of either does not decide the whole run; and the
+    # sim's p99 without the frames of the second after each cut (a model swap).
+    sel = phases == "soak"
+    st, ar = stamps[sel], arrivals[sel]
+    windows = []
+    window_s = min(60.0, soak_s)
+    for w0 in np.arange(0.0, soak_s - 0.5 * window_s, window_s):
+        a0, a1 = soak_start + w0, soak_start + w0 + window_s
+        sim_w, bare_w = st[(ar >= a0) & (ar < a1)], wakes[(wakes >= a0) & (wakes < a1)]
+        sim_p99, bare_p99 = 1e3 * jitter_p99(sim_w, period), 1e3 * jitter_p99(bare_w, period)
+        windows.append({"t_s": float(w0), "sim_p99_ms": sim_p99, "bare_p99_ms": bare_p99,
+                        "ratio": sim_p99 / bare_p99 if bare_p99 > 0 else float("nan")})
+    near_cut = np.zeros(ar.size, dtype=bool)
+    for c in cut_times:
+        near_cut |= (ar - soak_start >= c) & (ar - soak_start < c + 1.0)
+    intervals = np.abs(np.diff(st) - period)
+    away = intervals[~(near_cut[1:] | near_cut[:-1])] if intervals.size else intervals
+    ratios = np.array([w["ratio"] for w in windows])
+    worst = []
+    for k in np.argsort(intervals)[::-1][:40]:
+        at = float(ar[k + 1] - soak_start)
+        before = [c for c in cut_times if c <= at]
+        worst.append({"t_s": at, "deviation_ms": 1e3 * float(intervals[k]),
+                      "since_cut_s": at - before[-1] if before else None})
+    rows[0].update({
+        "windows": windows,
+        "window_ratio_median": float(np.nanmedian(ratios)) if ratios.size else float("nan"),
+        "windows_within_1_2x": int(np.sum(ratios <= 1.2)),
+        "worst_intervals": worst,
+        "stamp_jitter_p99_away_from_cuts_ms": 1e3 * float(np.percentile(away, 99)) if away.size else float("nan"),
+    })
     # Long gaps in the stream, and how long after the latest cut each began (a model swap?).
     soak_sel = phases != "warmup"
     st_all, ar_all = stamps[soak_sel], arrivals[soak_sel]
@@ -489,6 +524,16 @@ def main() -> int:
     memory = {name: {"base_mib": base[name] / 2**20, "end_mib": rss_end[name] / 2**20,
                      "growth_pct": 100.0 * (rss_end[name] - base[name]) / base[name] if base[name] else 0.0}
               for name in rss_end}
+    # RSS swings by a few MiB between model versions (two simulations alive during a swap,
+    # freed heap kept by the allocator), so the end sample may land high or low: compare
+    # also the peak of the first minute after warm-up with the peak of the last minute.
+    after = [s for t, s in rss_samples if warmup_s <= t < warmup_s + 60.0]
+    last = [s for t, s in rss_samples if t >= soak_s - 60.0]
+    for name in memory:
+        if after and last:
+            first_peak, last_peak = max(s[name] for s in after), max(s[name] for s in last)
+            memory[name].update({"peak_after_warmup_mib": first_peak / 2**20, "peak_last_minute_mib": last_peak / 2**20,
+                                 "peak_growth_pct": 100.0 * (last_peak - first_peak) / first_peak})
     depths = [d for _, d in probe.queue_depths]
     half = len(depths) // 2
     solver = diag_before_flood.get("solver", {})
@@ -523,10 +568,19 @@ def main() -> int:
         print(f"| {r['phase']} | {r['seconds']:.0f} | {r['frames']} | {r['rate_hz']:.1f} | "
               f"{r['stamp_jitter_p99_ms']:.2f} | {r['arrival_jitter_p99_ms']:.2f} | "
               f"{r['sleep_loop_jitter_p99_ms']:.2f} | {r['jitter_ratio']:.2f} | {r['max_gap_ms']:.1f} |")
-    print("\n| node | RSS after warm-up MiB | RSS at end MiB | growth % |")
-    print("|---|---|---|---|")
+    soak_row = rows[0]
+    print(f"\nsoak in {len(soak_row['windows'])} window(s) of {window_s:.0f} s: sim / bare p99 ms "
+          + ", ".join(f"{w['sim_p99_ms']:.2f}/{w['bare_p99_ms']:.2f}" for w in soak_row["windows"])
+          + f"; median ratio {soak_row['window_ratio_median']:.2f}, {soak_row['windows_within_1_2x']} of "
+          f"{len(soak_row['windows'])} within 1.2x; sim p99 without the second after each cut "
+          f"{soak_row['stamp_jitter_p99_away_from_cuts_ms']:.2f} ms")
+    print("\n| node | RSS after warm-up MiB | RSS at end MiB | growth % | peak, 1st minute after warm-up MiB | "
+          "peak, last minute MiB | peak growth % |")
+    print("|---|---|---|---|---|---|---|")
     for name, m in memory.items():
-        print(f"| {name} | {m['base_mib']:.0f} | {m['end_mib']:.0f} | {m['growth_pct']:+.1f} |")
+        print(f"| {name} | {m['base_mib']:.0f} | {m['end_mib']:.0f} | {m['growth_pct']:+.1f} | "
+              f"{m.get('peak_after_warmup_mib', float('nan')):.0f} | {m.get('peak_last_minute_mib', float('nan')):.0f} | "
+              f"{m.get('peak_growth_pct', float('nan')):+.1f} |")
     f = result["flood"]
     print(f"\ntouch moves sent {touches.sent:,}; cuts sent {cuts_sent} -> model versions seen "
           f"{result['model_versions_seen']}; NaN/inf pose frames {probe.non_finite}; sim queue depth max "

@@ -452,3 +452,66 @@ def test_state_dir_that_is_a_file_is_refused(ros, tmp_path):
     (tmp_path / "file").write_text("")
     with pytest.raises(ValueError, match="state_dir"):
         SimNode(context=ros.context, parameter_overrides=[Parameter("state_dir", value=str(tmp_path / "file"))])
+
+
+def _hold_model_decoding(monkeypatch):
+    """Make the sim's model decoding wait for the returned event; the names of the
+    threads it ran in are collected in the returned list."""
+    import threading
+
+    from dual_model_sim import sim_node
+
+    gate, threads, real = threading.Event(), [], codecs.model_from_msg
+
+    def held(msg):
+        threads.append(threading.current_thread().name)
+        gate.wait(30.0)
+        return real(msg)
+
+    monkeypatch.setattr(sim_node.codecs, "model_from_msg", held)
+    return gate, threads
+
+
+def test_a_new_model_is_decoded_off_the_executor_and_touches_for_it_wait(ros, monkeypatch):
+    first, second = small_model(0), small_model(1)
+    node = make_sim(ros, rate_hz=30.0)
+    wire = Wire(ros)
+    wire.publish_model(first)
+    wire.frame(version=first.version)
+    gate, threads = _hold_model_decoding(monkeypatch)
+    wire.publish_model(second)
+    ros.spin_until(lambda: threads, what="the decoding of the new model")
+    # While it decodes, this executor (the test's) keeps running the sim: frames of the
+    # old model keep coming, and a touch for the new version waits instead of being refused.
+    assert all(f.model_version == first.version for f in wire.frames_after(3))
+    wire.touch("begin", "early", surface_point(second), model_version=second.version)
+    ros.spin_until(lambda: node.stats()["touches_waiting_for_model"] == 1, what="the touch waiting for its model")
+    gate.set()
+    ros.spin_until(lambda: node.stats()["model_version"] == second.version and node.stats()["touches"] == 1,
+                   what="the new model with the early touch")
+    assert node.stats().get("bad_input.stale_model_version", 0) == 0
+    assert node.stats()["touches_waiting_for_model"] == 0
+    assert threads == ["sim-prepare"]
+
+
+def test_a_model_that_fails_to_decode_refuses_the_touches_waiting_for_it(ros, monkeypatch):
+    first, second = small_model(0), small_model(1)
+    node = make_sim(ros, rate_hz=30.0)
+    wire = Wire(ros)
+    wire.publish_model(first)
+    wire.frame(version=first.version)
+    wire.touch("begin", "held", surface_point(first))
+    ros.spin_until(lambda: node.stats()["touches"] == 1, what="a touch on the first model")
+    gate, threads = _hold_model_decoding(monkeypatch)
+    broken = codecs.model_to_msg(second)
+    broken.data = broken.data[:200]  # the label still announces the second version
+    wire.model_pub.publish(broken)
+    ros.spin_until(lambda: threads, what="the decoding of the broken model")
+    wire.touch("begin", "early", surface_point(second), model_version=second.version)
+    ros.spin_until(lambda: node.stats()["touches_waiting_for_model"] == 1, what="the touch waiting for its model")
+    gate.set()
+    ros.spin_until(lambda: node.stats().get("bad_input.stale_model_version", 0) == 1, what="the waiting touch refused")
+    stats = node.stats()
+    assert stats.get("bad_input.malformed_model", 0) == 1
+    assert stats["model_version"] == first.version and stats["touches"] == 1, "the old model and its touch stay"
+    assert all(f.model_version == first.version for f in wire.frames_after(3))

@@ -243,7 +243,11 @@ class SimNode(Node):
         self._heard: dict[str, float] = {}  # active touch id -> monotonic time of its last event
         self._accept_version: int | None = None  # newest model received (maybe not yet swapped in)
         self._pending_model: tuple[DualModel, Any] | None = None
-        self._to_prepare: DualModel | None = None
+        # A /dual_model message waiting to be decoded by the preparer, and the version its
+        # label announces: touches for that version wait in ``_early`` until it is decoded.
+        self._to_prepare: UInt8MultiArray | None = None
+        self._decoding: int | None = None
+        self._early: list[TouchEvent] = []
         self._prepare = threading.Condition(self._lock)
         self._pending_params: SolverParams | None = None
         self._clear_requested = False
@@ -328,6 +332,12 @@ class SimNode(Node):
     # ------------------------------------------------------------------ handlers (validate and queue)
 
     def _on_dual_model(self, msg: UInt8MultiArray) -> None:
+        """Hand a new model to the preparer; only its label is read here.
+
+        Decoding a model (~7 ms for the phantom) and building its simulation (~20 ms) are
+        done off the executor, so that the step timer and the touches are not held up by a
+        cut's new version.
+        """
         try:
             announced = codecs.model_version_from_msg(msg)
         except ValueError as error:
@@ -336,41 +346,62 @@ class SimNode(Node):
         if announced is not None and announced == self._accept_version:
             self.get_logger().debug(f"model version {announced} republished; keeping the simulation state")
             return
+        with self._lock:
+            self._to_prepare = msg  # a newer message supersedes one not yet decoded
+            self._decoding = announced
+            self._prepare.notify()
+
+    def _accept_model(self, msg: UInt8MultiArray) -> DualModel | None:
+        """Decode ``msg`` and make it the model the touches refer to; ``None`` if refused
+        (the old model and its touches stay)."""
+        previous = None
         try:
             model = codecs.model_from_msg(msg)
-        except codecs.NewerFormatError as error:
-            self._bad.report("model_newer_format", str(error))
-            return
-        except ValueError as error:
-            self._bad.report("malformed_model", str(error))
-            return
-        if model.version == self._accept_version:
-            return
+        except (codecs.NewerFormatError, ValueError) as error:
+            kind = "model_newer_format" if isinstance(error, codecs.NewerFormatError) else "malformed_model"
+            self._bad.report(kind, str(error))
+            model = None
         with self._lock:
-            previous = self._accept_version
-            self._accept_version = model.version
-            self._pending_model = None  # a model still waiting for its swap is superseded
-            # Touches belong to the old model and end with it; pins are carried over (or
-            # dropped) by the step that swaps the model in.  Touches for the new version
-            # wait in the queue until the swap.
-            self._queue.clear()
-            self._active.clear()
-            self._heard.clear()
-            self._to_prepare = model
-            self._prepare.notify()
+            if self._to_prepare is not None:  # superseded while decoding: the newer one decides
+                return None
+            early, self._early = self._early, []
+            self._decoding = None
+            if model is None or model.version == self._accept_version:
+                problems = [("stale_model_version", f"touch {e.touch_id!r} refers to model version "
+                                                    f"{e.model_version}, which was not accepted") for e in early]
+            else:
+                previous = self._accept_version
+                self._accept_version = model.version
+                self._pending_model = None  # a model still waiting for its swap is superseded
+                # Touches belong to the old model and end with it; pins are carried over (or
+                # dropped) by the step that swaps the model in.  Touches for the new version
+                # wait in the queue until the swap.
+                self._queue.clear()
+                self._active.clear()
+                self._heard.clear()
+                problems = [p for p in map(self._admit, early) if p is not None]
+        for problem in problems:
+            self._bad.report(*problem)
+        if model is None or model.version != self._accept_version:
+            return None
         self.get_logger().info(f"model version {model.version} ({model.n_particles} particles, "
                                f"{model.n_vertices} vertices) replaces {previous}")
+        return model
 
     def _prepare_loop(self) -> None:
-        """Build the ``Simulation`` of each new model off the executor and the step
-        (hundreds of ms at 2 100 particles); the step swaps it in when it is ready."""
+        """Decode each new model and build its ``Simulation`` off the executor and the step
+        (tens of ms at 2 100 particles); the step swaps it in when it is ready."""
         while True:
             with self._lock:
                 while self._to_prepare is None and not self._stop_stepping.is_set():
                     self._prepare.wait()
                 if self._stop_stepping.is_set():
                     return
-                model, self._to_prepare = self._to_prepare, None
+                msg, self._to_prepare = self._to_prepare, None
+            model = self._accept_model(msg)
+            if model is None:
+                continue
+            with self._lock:
                 params = self._params
             try:
                 sim = self._make_simulation(model, params)
@@ -410,6 +441,13 @@ class SimNode(Node):
     def _admit(self, event: TouchEvent) -> tuple[str, str] | None:
         """Check ``event`` against the touches so far and queue it; the problem if refused."""
         touch_id, kind = event.touch_id, event.kind
+        if event.model_version is not None and event.model_version != self._accept_version \
+                and event.model_version == self._decoding:  # its model is being decoded: wait for it
+            if len(self._early) >= self._queue_limit:
+                return "queue_full", (f"{self._queue_limit} touch events already wait for model version "
+                                      f"{event.model_version}")
+            self._early.append(event)
+            return None
         if self._accept_version is None:
             return "touch_before_model", f"touch {touch_id!r} arrived before any model"
         if event.model_version is not None and event.model_version != self._accept_version:
@@ -466,6 +504,7 @@ class SimNode(Node):
         with self._lock:
             has_model = self._accept_version is not None
             self._queue.clear()
+            self._early.clear()
             self._active.clear()
             self._heard.clear()
             self._pinned.clear()
@@ -772,6 +811,7 @@ class SimNode(Node):
         steps = list(self._step_seconds)
         with self._lock:
             queue_depth, high_water = len(self._queue), self._queue_high_water
+            waiting = len(self._early)
             touches, pins = len(self._active), len(self._pinned)
         return {
             "model_version": self._version if self._version is not None else "none",
@@ -788,6 +828,7 @@ class SimNode(Node):
             "pins": pins,
             "queue_depth": queue_depth,
             "queue_high_water": high_water,
+            "touches_waiting_for_model": waiting,
             "queue_size": self._queue_limit,
             "pins_kept_on_last_swap": len(self.pin_report["kept"]),
             "pins_dropped_on_last_swap": len(self.pin_report["dropped"]),
