@@ -472,12 +472,17 @@ def _hold_model_decoding(monkeypatch):
     return gate, threads
 
 
-def test_a_new_model_is_decoded_off_the_executor_and_touches_for_it_wait(ros, monkeypatch):
+def _running_on_the_first_of_two_models(ros):
     first, second = small_model(0), small_model(1)
     node = make_sim(ros, rate_hz=30.0)
     wire = Wire(ros)
     wire.publish_model(first)
     wire.frame(version=first.version)
+    return node, wire, first, second
+
+
+def test_a_new_model_is_decoded_off_the_executor_and_touches_for_it_wait(ros, monkeypatch):
+    node, wire, first, second = _running_on_the_first_of_two_models(ros)
     gate, threads = _hold_model_decoding(monkeypatch)
     wire.publish_model(second)
     ros.spin_until(lambda: threads, what="the decoding of the new model")
@@ -495,11 +500,7 @@ def test_a_new_model_is_decoded_off_the_executor_and_touches_for_it_wait(ros, mo
 
 
 def test_a_model_that_fails_to_decode_refuses_the_touches_waiting_for_it(ros, monkeypatch):
-    first, second = small_model(0), small_model(1)
-    node = make_sim(ros, rate_hz=30.0)
-    wire = Wire(ros)
-    wire.publish_model(first)
-    wire.frame(version=first.version)
+    node, wire, first, second = _running_on_the_first_of_two_models(ros)
     wire.touch("begin", "held", surface_point(first))
     ros.spin_until(lambda: node.stats()["touches"] == 1, what="a touch on the first model")
     gate, threads = _hold_model_decoding(monkeypatch)
