@@ -6,10 +6,11 @@ stack is spilled as in a user's set-up) and cuts the model back to back: each cu
 sent when the sim's poses carry the previous cut's version. RSS of each node is sampled
 after every version.
 
-The peer, in the same run: the same node set with glibc's *dynamic* mmap threshold off
-(``MALLOC_MMAP_THRESHOLD_=131072``: every block of 128 KiB or more is its own mapping and
-goes back to the system when freed). What grows in both runs is memory the nodes hold;
-what grows only in the default run is the allocator keeping freed heap for reuse.
+The peer, in the same run: the same node set with glibc's malloc left at its defaults
+(``MALLOC_ARENA_TEST=8``, glibc's own default on 64-bit, in the environment: with a malloc
+setting of the user's own the nodes do not fix the mmap and trim thresholds, see
+``msgs_py.process``). What grows in both runs is memory the nodes hold; what grows only
+in the peer is the allocator keeping freed heap for reuse.
 
 Prints a markdown table and writes ``bench/results/versions.json``.
 
@@ -97,7 +98,7 @@ def main() -> int:
     args = parser.parse_args()
     versions = args.versions or (20 if args.quick else 120)
     runs = {"default": run(versions, env_extra={}),
-            "fixed mmap threshold (peer)": run(versions, env_extra={"MALLOC_MMAP_THRESHOLD_": "131072"})}
+            "glibc malloc defaults (peer)": run(versions, env_extra={"MALLOC_ARENA_TEST": "8"})}
     result = {"versions": versions, "runs": {}}
     print(f"| run | node | RSS at start MiB | " + " | ".join(f"v{v}" for v in (1, 10, 20, 40, 80, 120)
                                                          if v <= versions) +

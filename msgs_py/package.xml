@@ -16,6 +16,7 @@
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-threadpoolctl</exec_depend>
   <!-- The /dual_model codec reads the file with dual_model_builder.model_file, imported when
        used: dual_model_builder depends on msgs_py, and colcon refuses dependency cycles. -->
 

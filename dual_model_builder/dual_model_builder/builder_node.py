@@ -44,6 +44,7 @@ from dual_model_builder import model_file
 from dual_model_builder.model_file import DualModel
 from msgs_py import codecs, diagnostics, names, qos
 from msgs_py.diagnostics import Level
+from msgs_py.process import configure_node_process
 from msgs_py.state import default_state_dir, file_stem
 
 REDUCERS = ("shortest", "quadric")
@@ -467,6 +468,7 @@ def main(args: Sequence[str] | None = None) -> int:
     import rclpy
 
     rclpy.init(args=args)
+    configure_node_process()  # BLAS threads, malloc thresholds: see msgs_py.process
     node = None
     try:
         node = BuilderNode()

@@ -43,6 +43,7 @@ from dual_model_sim.params import SolverParams
 from msgs_py import codecs, diagnostics, names, qos
 from msgs_py.codecs import TouchEvent
 from msgs_py.diagnostics import BadInputLog, Level
+from msgs_py.process import configure_node_process, limit_blas_threads
 from msgs_py.state import default_state_dir, file_stem
 
 SOLVER_PREFIX = "solver."
@@ -137,11 +138,13 @@ def solver_parameter_specs() -> list[tuple[str, Any, ParameterDescriptor]]:
 
 
 def _set_threads(threads: int) -> int:
-    """Set the numba thread count (0 = leave numba's default); the count in effect."""
+    """Set the numba and BLAS thread counts (0 = leave numba's default, BLAS on one
+    thread); the numba count in effect."""
     import numba
 
     if threads > 0:
         numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
+    limit_blas_threads(max(1, int(threads)))
     return int(numba.get_num_threads())
 
 
@@ -185,7 +188,8 @@ class SimNode(Node):
         self.declare_parameter("diagnostics_period_s", 1.0, _descriptor(
             "Period of /diagnostics [s]", ParameterType.PARAMETER_DOUBLE, low=0.05, high=60.0, read_only=True))
         self.declare_parameter("threads", 1, _descriptor(
-            "Numba threads of the solver kernels (process-wide); 0 = numba's default (one per core). "
+            "Numba threads of the solver kernels and BLAS threads (process-wide); 0 = numba's default "
+            "(one per core) and one BLAS thread. "
             "One thread avoids the spin-waits of an oversubscribed pool: a 300-particle step took "
             "0.33 ms on one thread and 53 ms on two threads of a busy two-core machine",
             ParameterType.PARAMETER_INTEGER, low=0, high=256, read_only=True))
@@ -858,6 +862,7 @@ def main(args: Sequence[str] | None = None) -> int:
     import rclpy
 
     rclpy.init(args=args)
+    configure_node_process()  # malloc thresholds (and BLAS, set again from `threads`): see msgs_py.process
     node = None
     try:
         node = SimNode()

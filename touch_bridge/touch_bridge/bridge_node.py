@@ -39,6 +39,7 @@ from visualization_msgs.msg import InteractiveMarkerFeedback
 
 from msgs_py import codecs, diagnostics, names, qos
 from msgs_py.diagnostics import BadInputLog, Level
+from msgs_py.process import configure_node_process
 
 from .bridge_core import BridgeCore
 from .mapping import CutStroke, TouchEvent
@@ -419,6 +420,7 @@ def main(args: Sequence[str] | None = None) -> int:
     from rclpy.signals import SignalHandlerOptions
 
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    configure_node_process()  # BLAS threads, malloc thresholds: see msgs_py.process
     stop = threading.Event()
 
     def on_signal(signum: int, frame: Any) -> None:
