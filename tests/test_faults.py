@@ -153,6 +153,51 @@ def test_builder_crash_restart_republishes_same_version_and_sim_keeps_its_state(
         _stopped(sim, builder)
 
 
+def _wall_stroke(dy: float = 0.0):
+    """A stroke through the top wall of the hollow sphere (``hollow_file``), ``dy`` voxels aside."""
+    c, r_out = 16.5, 14.0
+    x = c + np.array([-3.0, 0.0, 3.0]) + 0.23
+    points = np.stack([x, np.full(3, c + 0.31 + dy), np.full(3, c + r_out + 0.5)], axis=1) * 1e-3
+    return codecs.cut_to_msg(points, np.tile([0.0, 0.0, -1.0], (3, 1)))
+
+
+def test_builder_crash_restart_with_the_default_state_keeps_the_cuts_and_their_undo(ros, hollow_file,
+                                                                                      own_state_home):
+    pytest.importorskip("dual_model_builder.cut_session")
+    from std_srvs.srv import Trigger
+
+    # No state_dir given: the builder's default, $XDG_STATE_HOME/palpate.
+    builder = NodeProcess("builder", env=node_env(ros.domain_id, XDG_STATE_HOME=str(own_state_home)),
+                          overrides={"input_path": str(hollow_file), "particles": 200, "cut_radius_mm": 1.0})
+    watch = Watch(ros)
+    cut_pub = ros.node.create_publisher(PathMsg, names.CUT, qos.CUT)
+    try:
+        builder.start()
+        ros.spin_until(lambda: watch.models.messages, timeout_s=90.0, what="the built model")
+        versions = [watch.model_versions()[-1]]
+        ros.spin_until(lambda: cut_pub.get_subscription_count() > 0, timeout_s=30.0, what="the builder on /cut")
+        for dy in (-4.0, 4.0):
+            cut_pub.publish(_wall_stroke(dy))
+            ros.spin_until(lambda: watch.model_versions()[-1] not in versions, timeout_s=120.0, what="a cut model")
+            versions.append(watch.model_versions()[-1])
+        history = own_state_home / "palpate" / f"palpate_builder-cuts-{versions[0]:08x}.json"
+        assert history.is_file()
+        assert (history.with_name(history.name + ".undo") / "00001.npz").is_file(), "the first cut was spilled"
+
+        builder.kill(signal.SIGKILL)
+        assert not wait_gone(family(builder.pid), 5.0)
+        seen = len(watch.models.messages)
+        builder.restart()
+        ros.spin_until(lambda: len(watch.models.messages) > seen, timeout_s=90.0, what="the restarted builder's model")
+        assert watch.model_versions()[-1] == versions[2], "the restarted builder comes back with the cut model"
+        builder.wait_log(r"restored 2 cut\(s\)", timeout_s=10.0)
+        client = ros.node.create_client(Trigger, names.private_service(names.BUILDER_NODE, names.UNDO_CUT))
+        assert ros.call(client, Trigger.Request()).success
+        ros.spin_until(lambda: watch.model_versions()[-1] == versions[1], timeout_s=60.0, what="the model after undo")
+    finally:
+        _stopped(builder)
+
+
 # --------------------------------------------------------------------------- sim dies
 
 
@@ -165,9 +210,6 @@ def test_sim_crash_restart_comes_back_with_the_cut_model(ros, hollow_file, tmp_p
     sim = NodeProcess("sim", env=domain_env, overrides={"rate_hz": 30.0, "state_dir": str(tmp_path / "sim")})
     watch = Watch(ros)
     cut_pub = ros.node.create_publisher(PathMsg, names.CUT, qos.CUT)
-    c, r_out = 16.5, 14.0
-    x = c + np.array([-3.0, 0.0, 3.0]) + 0.23
-    points = np.stack([x, np.full(3, c + 0.31), np.full(3, c + r_out + 0.5)], axis=1) * 1e-3
     try:
         builder.start()
         sim.start()
@@ -175,7 +217,7 @@ def test_sim_crash_restart_comes_back_with_the_cut_model(ros, hollow_file, tmp_p
         base = codecs.model_version_from_msg(watch.models.last)
         watch.wait_poses_of(base)
         ros.spin_until(lambda: cut_pub.get_subscription_count() > 0, timeout_s=30.0, what="the builder on /cut")
-        cut_pub.publish(codecs.cut_to_msg(points, np.tile([0.0, 0.0, -1.0], (3, 1))))
+        cut_pub.publish(_wall_stroke())
         ros.spin_until(lambda: len(watch.models.messages) >= 2, timeout_s=120.0, what="the cut model")
         cut = codecs.model_version_from_msg(watch.models.last)
         assert cut != base
