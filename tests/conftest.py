@@ -31,6 +31,27 @@ def data_file(relative: str) -> Path:
     return path
 
 
+def _mask_file(path: Path, mask: np.ndarray) -> Path:
+    np.savez(path, mask=mask.astype(np.uint8), spacing=np.array([1.0, 1.0, 1.0]))
+    return path
+
+
+@pytest.fixture
+def blob_file(tmp_path: Path) -> Path:
+    """``sim_models.blob_mask`` as a 1 mm ``.npz`` volume."""
+    from sim_models import blob_mask
+
+    return _mask_file(tmp_path / "blob.npz", blob_mask())
+
+
+@pytest.fixture
+def hollow_file(tmp_path: Path) -> Path:
+    """``sim_models.hollow_mask`` as a 1 mm ``.npz`` volume."""
+    from sim_models import hollow_mask
+
+    return _mask_file(tmp_path / "hollow.npz", hollow_mask())
+
+
 @pytest.fixture(autouse=True)
 def own_state_home(monkeypatch, tmp_path_factory) -> Path:
     """Each test its own ``XDG_STATE_HOME``: nodes that keep state there by default (the

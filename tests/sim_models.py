@@ -31,6 +31,29 @@ def blob_mask(*, size: tuple[int, int, int] = (16, 14, 12)) -> np.ndarray:
     return mask
 
 
+#: The hollow sphere of the cut tests: a shell of radii 10..14 voxels in a 34³ grid.
+HOLLOW_N, HOLLOW_R_OUT, HOLLOW_R_IN = 34, 14.0, 10.0
+
+
+def hollow_mask(n: int = HOLLOW_N, r_out: float = HOLLOW_R_OUT, r_in: float = HOLLOW_R_IN) -> np.ndarray:
+    """(n, n, n) bool: a hollow sphere (a closed shell of radii r_in..r_out voxels, one cavity)."""
+    centre = (n - 1) / 2
+    g = np.indices((n,) * 3).astype(np.float64)
+    r = np.sqrt(((g - centre) ** 2).sum(axis=0))
+    return (r <= r_out) & (r >= r_in)
+
+
+def wall_stroke(dy: float = 0.0, *, n: int = HOLLOW_N, r_out: float = HOLLOW_R_OUT, half_length: float = 3.0,
+                samples: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """``(points, directions)`` of a straight stroke of ``samples`` points along x just
+    above the top wall of ``hollow_mask(n, r_out)`` (1 mm voxels, metres), ``dy`` voxels
+    aside, rays along -z."""
+    centre = (n - 1) / 2
+    x = centre + np.linspace(-half_length, half_length, samples) + 0.23
+    points = np.stack([x, np.full(samples, centre + 0.31 + dy), np.full(samples, centre + r_out + 0.5)], axis=1)
+    return points * SPACING_M, np.tile([0.0, 0.0, -1.0], (samples, 1))
+
+
 def small_model(seed: int = 0, *, particles: int = 300) -> DualModel:
     """A small valid dual model (~300 particles, ~1 k vertices, mm voxels, metres).
 

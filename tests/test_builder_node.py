@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ros_helpers import ros, subscribe  # noqa: F401
-from sim_models import blob_mask, small_model
+from sim_models import small_model, wall_stroke
 
 pytestmark = pytest.mark.ros
 
@@ -28,13 +28,6 @@ from msgs_py import codecs, diagnostics, names, qos  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 PARTICLES = 120
-
-
-@pytest.fixture
-def blob_file(tmp_path: Path) -> Path:
-    path = tmp_path / "blob.npz"
-    np.savez(path, mask=blob_mask().astype(np.uint8), spacing=np.array([1.0, 1.0, 1.0]))
-    return path
 
 
 def make_builder(ros, input_path, **overrides):
@@ -227,23 +220,10 @@ def test_sim_keeps_pins_across_a_cut_version(ros):
 # --------------------------------------------------------------------------- a real cut
 
 
-@pytest.fixture
-def hollow_file(tmp_path: Path) -> Path:
-    n, r_out, r_in = 34, 14.0, 10.0
-    c = (n - 1) / 2
-    g = np.indices((n, n, n)).astype(np.float64)
-    r = np.sqrt(((g - c) ** 2).sum(axis=0))
-    path = tmp_path / "hollow.npz"
-    np.savez(path, mask=((r <= r_out) & (r >= r_in)).astype(np.uint8), spacing=np.array([1.0, 1.0, 1.0]))
-    return path
-
-
 def test_real_cut_opens_the_wall_undo_and_restart_restores(ros, hollow_file, tmp_path):
     pytest.importorskip("dual_model_builder.cut_session")
-    c, r_out = 16.5, 14.0
-    x = c + np.array([-3.0, 0.0, 3.0]) + 0.23
-    points = np.stack([x, np.full(3, c + 0.31), np.full(3, c + r_out + 0.5)], axis=1) * 1e-3
-    stroke = codecs.cut_to_msg(points, np.tile([0.0, 0.0, -1.0], (3, 1)))
+    points, directions = wall_stroke()
+    stroke = codecs.cut_to_msg(points, directions)
     state = tmp_path / "state"
     builder = make_builder(ros, hollow_file, state_dir=str(state), cut_radius_mm=1.0, particles=200)
     models = subscribe(ros, UInt8MultiArray, names.DUAL_MODEL, qos.MODEL)

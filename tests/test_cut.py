@@ -9,16 +9,15 @@ import pytest
 
 from dual_model_builder import cut, mesh_reduce, model_file, pipeline, volume
 from naive_cut import cast_rays_naive
+from sim_models import SPACING_M, hollow_mask, wall_stroke
 
-SPACING = 1e-3
+SPACING = SPACING_M  # the voxel size of the sim_models helpers
 N, R_OUT, R_IN = 40, 16.0, 12.0
 C = (N - 1) / 2
 
 
 def _sphere_mask() -> np.ndarray:
-    g = np.indices((N, N, N)).astype(np.float64)
-    r = np.sqrt(((g - C) ** 2).sum(axis=0))
-    return (r <= R_OUT) & (r >= R_IN)
+    return hollow_mask(N, R_OUT, R_IN)
 
 
 @pytest.fixture(scope="module")
@@ -30,11 +29,8 @@ def shell() -> model_file.DualModel:
 
 def _top_stroke(half_length_vox: float = 5.0, samples: int = 5, dy: float = 0.0) -> cut.Stroke:
     """A straight stroke over the sphere's top, rays straight down (-z)."""
-    x = C + np.linspace(-half_length_vox, half_length_vox, samples) + 0.23
-    y = np.full(samples, C + 0.31 + dy)
-    z = np.full(samples, C + R_OUT + 0.5)
-    points = np.stack([x, y, z], axis=1) * SPACING
-    return cut.Stroke(points=points, directions=np.tile([0.0, 0.0, -1.0], (samples, 1)))
+    points, directions = wall_stroke(dy, n=N, r_out=R_OUT, half_length=half_length_vox, samples=samples)
+    return cut.Stroke(points=points, directions=directions)
 
 
 def _topology(model):

@@ -7,27 +7,21 @@ import json
 import numpy as np
 import pytest
 
+from sim_models import SPACING_M, hollow_mask, wall_stroke
+
 from dual_model_builder import cut, model_file, pipeline, volume
 from dual_model_builder.cut_session import CutSession
-
-SPACING = 1e-3
-N, R_OUT, R_IN = 34, 14.0, 10.0
-C = (N - 1) / 2
 
 
 @pytest.fixture(scope="module")
 def base() -> model_file.DualModel:
-    g = np.indices((N, N, N)).astype(np.float64)
-    r = np.sqrt(((g - C) ** 2).sum(axis=0))
-    mask = (r <= R_OUT) & (r >= R_IN)
-    vol = volume.Volume(mask=mask, spacing=np.full(3, SPACING), origin=np.zeros(3), direction=np.eye(3))
+    vol = volume.Volume(mask=hollow_mask(), spacing=np.full(3, SPACING_M), origin=np.zeros(3), direction=np.eye(3))
     return pipeline.build_dual_model(vol, particles=200)
 
 
 def _stroke(dy: float) -> cut.Stroke:
-    x = C + np.array([-3.0, 0.0, 3.0]) + 0.23
-    points = np.stack([x, np.full(3, C + 0.31 + dy), np.full(3, C + R_OUT + 0.5)], axis=1) * SPACING
-    return cut.Stroke(points=points, directions=np.tile([0.0, 0.0, -1.0], (3, 1)))
+    points, directions = wall_stroke(dy)
+    return cut.Stroke(points=points, directions=directions)
 
 
 def test_repeated_cuts_and_undo_return_exact_models(base):

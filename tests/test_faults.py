@@ -21,7 +21,7 @@ import pytest
 
 from fault_helpers import Diagnostics, NodeProcess, PoseLog, alive, family, node_env, wait_gone
 from ros_helpers import Collector, ros  # noqa: F401
-from sim_models import blob_mask
+from sim_models import wall_stroke
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -38,24 +38,6 @@ from touch_bridge.synthetic import sphere_model  # noqa: E402
 RADIUS = 0.05
 #: The issue's bound for a node to exit on SIGINT/SIGTERM.
 EXIT_WITHIN_S = 2.0
-
-
-@pytest.fixture
-def blob_file(tmp_path: Path) -> Path:
-    path = tmp_path / "blob.npz"
-    np.savez(path, mask=blob_mask().astype(np.uint8), spacing=np.array([1.0, 1.0, 1.0]))
-    return path
-
-
-@pytest.fixture
-def hollow_file(tmp_path: Path) -> Path:
-    n, r_out, r_in = 34, 14.0, 10.0
-    c = (n - 1) / 2
-    g = np.indices((n, n, n)).astype(np.float64)
-    r = np.sqrt(((g - c) ** 2).sum(axis=0))
-    path = tmp_path / "hollow.npz"
-    np.savez(path, mask=((r <= r_out) & (r >= r_in)).astype(np.uint8), spacing=np.array([1.0, 1.0, 1.0]))
-    return path
 
 
 class Watch:
@@ -154,11 +136,8 @@ def test_builder_crash_restart_republishes_same_version_and_sim_keeps_its_state(
 
 
 def _wall_stroke(dy: float = 0.0):
-    """A stroke through the top wall of the hollow sphere (``hollow_file``), ``dy`` voxels aside."""
-    c, r_out = 16.5, 14.0
-    x = c + np.array([-3.0, 0.0, 3.0]) + 0.23
-    points = np.stack([x, np.full(3, c + 0.31 + dy), np.full(3, c + r_out + 0.5)], axis=1) * 1e-3
-    return codecs.cut_to_msg(points, np.tile([0.0, 0.0, -1.0], (3, 1)))
+    """``sim_models.wall_stroke`` as a ``/cut`` message."""
+    return codecs.cut_to_msg(*wall_stroke(dy))
 
 
 def test_builder_crash_restart_with_the_default_state_keeps_the_cuts_and_their_undo(ros, hollow_file,

@@ -10,12 +10,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import psutil
 import pytest
 
 from ros_helpers import ros, subscribe  # noqa: F401
-from sim_models import blob_mask
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -26,13 +24,6 @@ from dual_model_builder.launch import NODES, NodeSet, _overrides, _parser  # noq
 from msgs_py import codecs, names, qos  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture
-def blob_file(tmp_path: Path) -> Path:
-    path = tmp_path / "blob.npz"
-    np.savez(path, mask=blob_mask().astype(np.uint8), spacing=np.array([1.0, 1.0, 1.0]))
-    return path
 
 
 def _env(ros) -> dict[str, str]:

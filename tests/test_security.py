@@ -19,12 +19,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import psutil
 import pytest
 
 from ros_helpers import test_domain_id
-from sim_models import blob_mask
 
 from dual_model_builder.launch import NodeSet
 
@@ -61,13 +59,6 @@ def listening(processes: list[psutil.Process]) -> list[tuple[str, str, int]]:
 
 def _is_loopback(ip: str) -> bool:
     return ipaddress.ip_address(ip.split("%")[0]).is_loopback
-
-
-@pytest.fixture
-def blob_file(tmp_path: Path) -> Path:
-    path = tmp_path / "blob.npz"
-    np.savez(path, mask=blob_mask().astype(np.uint8), spacing=np.array([1.0, 1.0, 1.0]))
-    return path
 
 
 @pytest.mark.ros
