@@ -91,6 +91,41 @@ def jitter_p99(times: np.ndarray, period: float) -> float:
     return float(np.percentile(np.abs(np.diff(times) - period), 99))
 
 
+def node_env(domain: int, **extra: str) -> dict[str, str]:
+    """Environment of the node processes: their own DDS domain on this machine, this tree's
+    packages, the shared numba cache."""
+    return {"ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+            "NUMBA_CACHE_DIR": os.environ["NUMBA_CACHE_DIR"],
+            "PYTHONPATH": os.pathsep.join(str(ROOT / p) for p in ("dual_model_builder", "dual_model_sim",
+                                                                   "touch_bridge", "msgs_py")),
+            **extra}
+
+
+def wait_until_up(nodes, probe: "Probe", timeout_s: float = 300.0) -> float:
+    """Spin ``probe`` until it has the model and 30 pose frames; the seconds it took.
+    Exits with the nodes' output if one of them exits or ``timeout_s`` passes."""
+    t0 = time.monotonic()
+    while probe.model is None or len(probe.stamps) < 30:
+        if not nodes.running():
+            raise SystemExit(f"a node exited: {nodes.exited()}\n" +
+                             "\n".join(nodes.output(n)[-2000:] for n in nodes.names))
+        if time.monotonic() - t0 > timeout_s:
+            raise SystemExit(f"no model/poses within {timeout_s:.0f} s")
+        probe.spin_for(0.1)
+    return time.monotonic() - t0
+
+
+def _next_tick(target: float, period: float) -> float:
+    """Sleep to ``target + period`` (an absolute schedule) and return it; when that has
+    already passed, return now (the schedule restarts instead of bursting to catch up)."""
+    target += period
+    delay = target - time.monotonic()
+    if delay > 0:
+        time.sleep(delay)
+        return target
+    return time.monotonic()
+
+
 class Probe:
     """The bench's own ROS side: watches poses/models/diagnostics, publishes touches, cuts and junk."""
 
@@ -235,12 +270,7 @@ class Touches(threading.Thread):
                     self.probe.touch_pub.publish(codecs.touch_to_msg(codecs.MOVE, f"soak/{i}", goal,
                                                                      model_version=version))
                     self.sent += 1
-            target += period
-            delay = target - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                target = time.monotonic()
+            target = _next_tick(target, period)
         if anchors is not None:
             for i in range(self.count):
                 self.probe.touch_pub.publish(codecs.touch_to_msg(codecs.END, f"soak/{i}", model_version=version))
@@ -307,12 +337,7 @@ class Flood(threading.Thread):
                                 pass
                         ws = None
             tick += 1
-            target += period
-            delay = target - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                target = time.monotonic()
+            target = _next_tick(target, period)
         if ws is not None:
             ws.close()
 
@@ -373,11 +398,7 @@ def main() -> int:
 
     domain = 100 + os.getpid() % 100
     soak_s = 60.0 * args.minutes
-    env = {"ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-           "NUMBA_CACHE_DIR": os.environ["NUMBA_CACHE_DIR"],
-           "PYTHONPATH": os.pathsep.join(str(ROOT / p) for p in ("dual_model_builder", "dual_model_sim",
-                                                                  "touch_bridge", "msgs_py"))}
-    nodes = NodeSet(["builder", "sim", "bridge"], env=env, stop_timeout_s=5.0,
+    nodes = NodeSet(["builder", "sim", "bridge"], env=node_env(domain), stop_timeout_s=5.0,
                     overrides={"builder": {"particles": args.particles, "state_dir": tempfile.mkdtemp(prefix="palpate-soak-")},
                                # pins and cut state of this run stay in a throw-away folder
                                "sim": {"rate_hz": args.rate_hz, "state_dir": tempfile.mkdtemp(prefix="palpate-soak-"),
@@ -389,15 +410,7 @@ def main() -> int:
                     "quick": args.quick, "config": {k: (str(v) if isinstance(v, Path) else v)
                                                     for k, v in vars(args).items()}}
     with nodes:
-        t0 = time.monotonic()
-        while probe.model is None or len(probe.stamps) < 30:
-            if not nodes.running():
-                raise SystemExit(f"a node exited: {nodes.exited()}\n" +
-                                 "\n".join(nodes.output(n)[-2000:] for n in nodes.names))
-            if time.monotonic() - t0 > 300:
-                raise SystemExit("no model/poses within 300 s")
-            probe.spin_for(0.1)
-        result["startup_s"] = time.monotonic() - t0
+        result["startup_s"] = wait_until_up(nodes, probe)
         port = re.search(r"touch page: http://127\.0\.0\.1:(\d+)/", nodes.output("bridge"))
         ws_url = f"ws://127.0.0.1:{port.group(1)}/ws" if port else None
         origin = f"http://127.0.0.1:{port.group(1)}" if port else None

@@ -41,12 +41,7 @@ def run(versions: int, *, env_extra: dict[str, str], seed: int = 7) -> dict:
     from msgs_py import codecs
 
     domain = 100 + (os.getpid() + len(env_extra)) % 100
-    env = {"ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-           "NUMBA_CACHE_DIR": os.environ["NUMBA_CACHE_DIR"],
-           "PYTHONPATH": os.pathsep.join(str(soak.ROOT / p) for p in ("dual_model_builder", "dual_model_sim",
-                                                                       "touch_bridge", "msgs_py")),
-           **env_extra}
-    nodes = NodeSet(["builder", "sim"], env=env, stop_timeout_s=5.0,
+    nodes = NodeSet(["builder", "sim"], env=soak.node_env(domain, **env_extra), stop_timeout_s=5.0,
                     overrides={"builder": {"state_dir": tempfile.mkdtemp(prefix="palpate-versions-")},
                                "sim": {"rate_hz": 60.0, "state_dir": tempfile.mkdtemp(prefix="palpate-versions-")}})
     probe = soak.Probe(domain)
@@ -54,11 +49,7 @@ def run(versions: int, *, env_extra: dict[str, str], seed: int = 7) -> dict:
     rss: list[dict[str, float]] = []
     seconds: list[float] = []
     with nodes:
-        t0 = time.monotonic()
-        while probe.model is None or len(probe.stamps) < 30:
-            if not nodes.running() or time.monotonic() - t0 > 300:
-                raise SystemExit(f"the node set did not come up: {nodes.exited()}")
-            probe.spin_for(0.1)
+        soak.wait_until_up(nodes, probe)
         probe.spin_for(1.0)
         rss.append({k: v / MIB for k, v in soak._rss(nodes.processes).items()})
         for _ in range(versions):

@@ -33,7 +33,6 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.exceptions import ParameterUninitializedException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from nav_msgs.msg import Path as PathMsg
@@ -44,7 +43,7 @@ from dual_model_builder import model_file
 from dual_model_builder.model_file import DualModel
 from msgs_py import codecs, diagnostics, names, qos
 from msgs_py.diagnostics import Level
-from msgs_py.process import configure_node_process
+from msgs_py.process import spin_node
 from msgs_py.state import default_state_dir, file_stem
 
 REDUCERS = ("shortest", "quadric")
@@ -465,20 +464,7 @@ class BuilderNode(Node):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    import rclpy
-
-    rclpy.init(args=args)
-    configure_node_process()  # BLAS threads, malloc thresholds: see msgs_py.process
-    node = None
-    try:
-        node = BuilderNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    node = spin_node(BuilderNode, args)  # with BLAS threads and malloc thresholds: see msgs_py.process
     if node is not None and node.building:
         # A kernel mid-build cannot be interrupted; the result is not wanted any more.
         os._exit(0)

@@ -28,7 +28,6 @@ import numpy as np
 
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
                                 SetParametersResult)
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import PointCloud2
@@ -43,7 +42,7 @@ from dual_model_sim.params import SolverParams
 from msgs_py import codecs, diagnostics, names, qos
 from msgs_py.codecs import TouchEvent
 from msgs_py.diagnostics import BadInputLog, Level
-from msgs_py.process import configure_node_process, limit_blas_threads
+from msgs_py.process import limit_blas_threads, spin_node
 from msgs_py.state import default_state_dir, file_stem
 
 SOLVER_PREFIX = "solver."
@@ -358,7 +357,6 @@ class SimNode(Node):
     def _accept_model(self, msg: UInt8MultiArray) -> DualModel | None:
         """Decode ``msg`` and make it the model the touches refer to; ``None`` if refused
         (the old model and its touches stay)."""
-        previous = None
         try:
             model = codecs.model_from_msg(msg)
         except (codecs.NewerFormatError, ValueError) as error:
@@ -370,11 +368,12 @@ class SimNode(Node):
                 return None
             early, self._early = self._early, []
             self._decoding = None
-            if model is None or model.version == self._accept_version:
+            previous = self._accept_version
+            accepted = model is not None and model.version != previous
+            if not accepted:
                 problems = [("stale_model_version", f"touch {e.touch_id!r} refers to model version "
                                                     f"{e.model_version}, which was not accepted") for e in early]
             else:
-                previous = self._accept_version
                 self._accept_version = model.version
                 self._pending_model = None  # a model still waiting for its swap is superseded
                 # Touches belong to the old model and end with it; pins are carried over (or
@@ -386,7 +385,7 @@ class SimNode(Node):
                 problems = [p for p in map(self._admit, early) if p is not None]
         for problem in problems:
             self._bad.report(*problem)
-        if model is None or model.version != self._accept_version:
+        if not accepted:
             return None
         self.get_logger().info(f"model version {model.version} ({model.n_particles} particles, "
                                f"{model.n_vertices} vertices) replaces {previous}")
@@ -859,20 +858,8 @@ class SimNode(Node):
 
 
 def main(args: Sequence[str] | None = None) -> int:
-    import rclpy
-
-    rclpy.init(args=args)
-    configure_node_process()  # malloc thresholds (and BLAS, set again from `threads`): see msgs_py.process
-    node = None
-    try:
-        node = SimNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    # malloc thresholds: see msgs_py.process; BLAS threads come from the `threads` parameter
+    spin_node(SimNode, args, blas_threads=None)
     return 0
 
 

@@ -27,8 +27,10 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+from collections.abc import Callable, Sequence
+from typing import Any
 
-__all__ = ["configure_node_process", "limit_blas_threads", "tune_malloc", "user_malloc_settings"]
+__all__ = ["configure_node_process", "limit_blas_threads", "spin_node", "tune_malloc", "user_malloc_settings"]
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
 
@@ -79,8 +81,32 @@ def tune_malloc(*, mmap_threshold: int = 1 << 20, trim_threshold: int = 64 << 20
     return bool(mallopt(_M_MMAP_THRESHOLD, mmap_threshold)) and bool(mallopt(_M_TRIM_THRESHOLD, trim_threshold))
 
 
-def configure_node_process(*, blas_threads: int = 1) -> dict[str, object]:
-    """What a node's ``main`` applies before it creates its node: BLAS threads and the
-    malloc thresholds above. Process-wide, so a library user's process is left alone:
-    only the node executables call it. Returns what was applied."""
-    return {"blas_threads": limit_blas_threads(blas_threads), "malloc_tuned": tune_malloc()}
+def configure_node_process(*, blas_threads: int | None = 1) -> dict[str, object]:
+    """What a node's ``main`` applies before it creates its node: BLAS threads (``None``:
+    left to the node) and the malloc thresholds above. Process-wide, so a library user's
+    process is left alone: only the node executables call it. Returns what was applied."""
+    threads = None if blas_threads is None else limit_blas_threads(blas_threads)
+    return {"blas_threads": threads, "malloc_tuned": tune_malloc()}
+
+
+def spin_node(make_node: Callable[[], Any], args: Sequence[str] | None = None, *,
+              blas_threads: int | None = 1) -> Any:
+    """The ``main`` of a node executable: ``rclpy.init(args)``, ``configure_node_process``,
+    ``make_node()``, spin until Ctrl-C / SIGTERM or an external shutdown, destroy the node,
+    shut down. Returns the (destroyed) node, or ``None`` if there was none."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=args)
+    configure_node_process(blas_threads=blas_threads)
+    node = None
+    try:
+        node = make_node()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return node
