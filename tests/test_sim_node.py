@@ -57,6 +57,11 @@ class Wire:
     def touch(self, kind, touch_id, point=None, **kw):
         self.touch_pub.publish(codecs.touch_to_msg(kind, touch_id, point, **kw))
 
+    def publish_and_wait(self, model):
+        """Publish ``model`` and spin until the sim's first frame of it; that frame."""
+        self.publish_model(model)
+        return self.frame(version=model.version)
+
     def frame(self, *, version=None, after=0):
         """Spin until a poses frame (of ``version``) arrives after index ``after``; decoded."""
         def ready():
@@ -151,8 +156,7 @@ def test_poses_at_the_set_rate(ros, clock):
     assert node.stats()["step_clock"] == clock
     assert node.step_period_s == pytest.approx(1 / 30.0)
     wire = Wire(ros)
-    wire.publish_model(model)
-    frame = wire.frame(version=model.version)
+    frame = wire.publish_and_wait(model)
     assert frame.positions.shape == (model.n_particles, 3)
     assert frame.frame_id == names.DEFAULT_FRAME_ID
     frames = wire.frames_after(16, version=model.version)
@@ -167,8 +171,7 @@ def test_touch_moves_particles(ros):
     model = small_model()
     node = make_sim(ros, rate_hz=30.0)
     wire = Wire(ros)
-    wire.publish_model(model)
-    wire.frame(version=model.version)
+    wire.publish_and_wait(model)
     point = surface_point(model)
     displacement = np.array([0.004, 0.0, 0.0])
     wire.touch("begin", "finger", point)
@@ -181,8 +184,7 @@ def test_pin_survives_mouse_up_and_clear_pins_releases(ros):
     # A tether to the rest pose keeps the body in place once the pin lets go.
     node = make_sim(ros, rate_hz=30.0, **{"solver.tether": True, "solver.tether_compliance": 1e-3})
     wire = Wire(ros)
-    wire.publish_model(model)
-    wire.frame(version=model.version)
+    wire.publish_and_wait(model)
     point = surface_point(model)
     displacement = np.array([0.0, 0.0, 0.004])
     wire.touch("begin", "f1", point)
@@ -214,8 +216,7 @@ def test_new_model_version_replaces_old_cleanly(ros):
     assert first.version != second.version
     node = make_sim(ros, rate_hz=30.0)
     wire = Wire(ros)
-    wire.publish_model(first)
-    wire.frame(version=first.version)
+    wire.publish_and_wait(first)
     point = surface_point(first)
     wire.touch("begin", "kept", point)
     wire.touch("pin", "kept")
@@ -287,8 +288,7 @@ def test_every_bad_input_is_counted_logged_once_and_ignored(ros):
     ros.spin_until(lambda: node.stats().get("bad_input.model_newer_format", 0) >= 1, what="newer counted")
     assert node.stats()["model_version"] == "none"
 
-    wire.publish_model(model)
-    wire.frame(version=model.version)
+    wire.publish_and_wait(model)
     point = surface_point(model)
     nan = np.array([np.nan, 0.0, 0.0])
     wire.touch("end", "ghost")                          # unknown touch id
@@ -321,8 +321,7 @@ def test_touch_flood_keeps_queue_bounded_and_rate(ros):
     model = small_model()
     node = make_sim(ros, rate_hz=30.0, queue_size=8, factory=FakeSimulation)
     wire = Wire(ros)
-    wire.publish_model(model)
-    wire.frame(version=model.version)
+    wire.publish_and_wait(model)
     point = surface_point(model)
     fingers = [f"f{i}" for i in range(20)]  # more fingers than queue slots
     for finger in fingers:
@@ -353,8 +352,7 @@ def test_a_touch_not_heard_of_times_out_keep_alive_holds_it_pins_never(ros):
     model = small_model()
     node = make_sim(ros, rate_hz=30.0, touch_timeout_s=0.6, factory=FakeSimulation)
     wire = Wire(ros)
-    wire.publish_model(model)
-    wire.frame(version=model.version)
+    wire.publish_and_wait(model)
     point = surface_point(model)
     wire.touch("begin", "held", point)
     wire.touch("begin", "pinned", point)
@@ -379,8 +377,7 @@ def test_touch_timeout_zero_never_ends_a_touch(ros):
     model = small_model()
     node = make_sim(ros, rate_hz=30.0, touch_timeout_s=0.0, factory=FakeSimulation)
     wire = Wire(ros)
-    wire.publish_model(model)
-    wire.frame(version=model.version)
+    wire.publish_and_wait(model)
     wire.touch("begin", "f", surface_point(model))
     ros.spin_until(lambda: node.stats()["touches"] == 1, what="the touch")
     ros.spin_for(1.0)
@@ -413,8 +410,7 @@ def test_pins_persist_and_come_back_after_a_crash(ros, tmp_path):
     model = small_model()
     node = make_sim(ros, rate_hz=30.0, state_dir=str(tmp_path / "state"))
     wire = Wire(ros)
-    wire.publish_model(model)
-    wire.frame(version=model.version)
+    wire.publish_and_wait(model)
     point = surface_point(model)
     displacement = np.array([0.0, 0.0, 0.004])
     wire.touch("begin", "f1", point)
@@ -476,8 +472,7 @@ def _running_on_the_first_of_two_models(ros):
     first, second = small_model(0), small_model(1)
     node = make_sim(ros, rate_hz=30.0)
     wire = Wire(ros)
-    wire.publish_model(first)
-    wire.frame(version=first.version)
+    wire.publish_and_wait(first)
     return node, wire, first, second
 
 
