@@ -305,14 +305,15 @@ def test_weighted_group_matching_matches_numpy(rng):
     outputs = []
     for group_weight in (None, weight):
         q_out, rot, centroid = np.empty((n, 4)), np.empty((n, 3, 3)), np.empty((n, 3))
-        t_out, goal_sum = np.empty((n, 12)), np.empty((n, 3))
+        t_out, goal_sum = np.empty((n, 12)), np.empty((n + 1, 3))
         args = (terms, sim._mass, sim._moments, sim._centre, ptr, idx, sim._offsets,
-                sim._group_mass, q, 20, False, q_out, rot, centroid, t_out, goal_sum)
+                sim._group_mass, q, 20, False, q_out, rot, centroid, t_out, goal_sum,
+                sim._splits[1], np.empty((0, 12)))
         if group_weight is None:
             kernels._match_groups(*args)
         else:
             kernels._match_groups(*args, group_weight)
-        outputs.append((rot.copy(), centroid.copy(), goal_sum.copy()))
+        outputs.append((rot.copy(), centroid.copy(), goal_sum[:n].copy()))
     (rot, centroid, plain), (rot_w, centroid_w, weighted) = outputs
     np.testing.assert_array_equal(rot, rot_w)
     np.testing.assert_array_equal(centroid, centroid_w)

@@ -155,7 +155,7 @@ def test_mesh_normals_kernel_matches_naive(model, rng, bones_used):
     normals = np.full((n, 3), np.nan, np.float32)
     kernels._mesh_normals(vertices, skinner._open_faces, skinner._open_vertices,
                           skinner._rigid_vertices, skinner._rigid_bone, skinner._rest_normals,
-                          skinner._bones, normals)
+                          skinner._bones, normals, *skinner._face_normals[1])
     reference = naive_sim.vertex_normals(naive_sim.face_normals(vertices, model.faces), model.faces, n)
     np.testing.assert_allclose(normals, reference, atol=1e-5)
     _, skinned = skinner.skin(x, q)  # whichever kernel the skinner chose

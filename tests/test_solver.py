@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 import naive_sim
 from msgs_py.model_file import DualModel
-from dual_model_sim import kernels
+from dual_model_sim import kernels, threads
 from dual_model_sim.params import SolverParams, validate
 from dual_model_sim.solver import (Simulation, build_groups, particle_mass_and_moments,
                                    rigid_shape_error)
@@ -364,9 +364,11 @@ def test_ellipsoid_and_match_groups_match_naive(model, prepared, rng):
         q_out, rot, centroid = np.empty((n, 4)), np.empty((n, 3, 3)), np.empty((n, 3))
         if have_rot:  # rot on entry = the matrices of q: the same result as rebuilding them
             kernels._quats_to_matrices(q, rot)
-        terms_out, goal_sum = np.full((n, 12), np.nan), np.full((n, 3), np.nan)
+        terms_out, goal_sum = np.full((n, 12), np.nan), np.full((n + 1, 3), np.nan)
         kernels._match_groups(terms, mass, moments, centre, ptr, idx, sim._offsets, sim._group_mass,
-                              q, 60, have_rot, q_out, rot, centroid, terms_out, goal_sum)
+                              q, 60, have_rot, q_out, rot, centroid, terms_out, goal_sum,
+                              threads.partition(ptr, idx, n, 1), np.empty((0, 12)))
+        goal_sum = goal_sum[:n]
         ref_rot, ref_centroid = naive_sim.match_groups(x, mass, ell, ptr, idx, sim._offsets,
                                                        sim._group_mass)
         np.testing.assert_allclose(centroid, ref_centroid, atol=1e-15)

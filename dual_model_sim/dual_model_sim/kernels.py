@@ -15,10 +15,17 @@ Each kernel has a slow numpy twin in ``tests/naive_sim.py``.
 
 from __future__ import annotations
 
+import types
+from types import SimpleNamespace
 from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
+
+#: False in this module; True in the parallel twins (:data:`parallel`), whose scatters run
+#: in the blocks of a :class:`Partition` (a compile-time constant: the serial kernels
+#: carry none of the blocks' tests).
+_TWIN = False
 
 # --------------------------------------------------------------------------- quaternions
 
@@ -203,7 +210,8 @@ def _match_groups(terms: np.ndarray, mass: np.ndarray, moments: np.ndarray, cent
                   group_ptr: np.ndarray, group_idx: np.ndarray, offsets: np.ndarray,
                   group_mass: np.ndarray, q_in: np.ndarray, rotation_iterations: int,
                   have_rot: bool, q_out: np.ndarray, rot: np.ndarray, centroid_out: np.ndarray,
-                  terms_out: np.ndarray, goal_sum: np.ndarray, group_weight=None) -> None:
+                  terms_out: np.ndarray, goal_sum: np.ndarray, split: Partition,
+                  frame_out: np.ndarray, group_weight=None) -> None:
     """Generalised shape matching (Müller & Chentanez 2011) of every group.
 
     A_i = Σ_j [m_j Q_j C_j + m_j (x_j - c_i)(x̄_j - c̄_i)ᵀ] over the group's members j,
@@ -216,7 +224,15 @@ def _match_groups(terms: np.ndarray, mass: np.ndarray, moments: np.ndarray, cent
     particle i's term for the next iteration (``terms_out[i, 9:]`` is left to
     :func:`_project_particles`).  Each member j's goal in group i, R_i (x̄_j - c̄_i) + c_i,
     is added to ``goal_sum[j]`` (zeroed here), so the particle update needs no second
-    walk over the groups.  Serial: groups scatter into shared rows of ``goal_sum``.
+    walk over the groups.
+
+    The groups run in the blocks of ``split`` (one block: serial), one thread each, in
+    increasing i, and scatter to ``split.targets``.  A member of groups in two blocks
+    (``split.boundary``) is scattered to its block's spare row of ``goal_sum`` (P + B, 3)
+    instead; its groups (``split.left_out``) write ``frame_out[i]`` (12,) = [k_i R_i (row
+    major) | k_i c_i], and :func:`_gather_goals` sums its goals afterwards.  Either way a
+    member's goals are summed in increasing i, so the result is bitwise the same for any
+    partition (with one block nothing is left out: ``frame_out`` may be empty).
 
     ``group_weight`` (P,), optional: group i's stiffness per unit member mass k_i (s⁻²);
     its goals are added as k_i g_ij (the weighted sum the particle update divides by
@@ -224,66 +240,95 @@ def _match_groups(terms: np.ndarray, mass: np.ndarray, moments: np.ndarray, cent
     """
     goal_sum[:] = 0.0
     sx, sy, sz = centre[0], centre[1], centre[2]
-    for i in range(group_ptr.shape[0] - 1):
-        start = group_ptr[i]
-        stop = group_ptr[i + 1]
-        cx = 0.0
-        cy = 0.0
-        cz = 0.0
-        a00 = a01 = a02 = a10 = a11 = a12 = a20 = a21 = a22 = 0.0
-        for e in range(start, stop):
-            j = group_idx[e]
-            px = terms[j, 9]
-            py = terms[j, 10]
-            pz = terms[j, 11]
-            cx += px
-            cy += py
-            cz += pz
+    target, left_out, blocks = split.targets, split.left_out, split.blocks
+    for b in prange(blocks.shape[0] - 1):
+        for i in range(blocks[b], blocks[b + 1]):
+            start = group_ptr[i]
+            stop = group_ptr[i + 1]
+            cx = 0.0
+            cy = 0.0
+            cz = 0.0
+            a00 = a01 = a02 = a10 = a11 = a12 = a20 = a21 = a22 = 0.0
+            for e in range(start, stop):
+                j = group_idx[e]
+                px = terms[j, 9]
+                py = terms[j, 10]
+                pz = terms[j, 11]
+                cx += px
+                cy += py
+                cz += pz
+                ox, oy, oz = offsets[e, 0], offsets[e, 1], offsets[e, 2]
+                a00 += terms[j, 0] + px * ox
+                a01 += terms[j, 1] + px * oy
+                a02 += terms[j, 2] + px * oz
+                a10 += terms[j, 3] + py * ox
+                a11 += terms[j, 4] + py * oy
+                a12 += terms[j, 5] + py * oz
+                a20 += terms[j, 6] + pz * ox
+                a21 += terms[j, 7] + pz * oy
+                a22 += terms[j, 8] + pz * oz
+            total = group_mass[i]
+            quat = q_out[i]
+            for d in range(4):
+                quat[d] = q_in[i, d]
+            r = rot[i]
+            _extract_rotation(a00, a01, a02, a10, a11, a12, a20, a21, a22, quat,
+                              rotation_iterations, r, have_rot)
+            gx0 = sx + cx / total
+            gy0 = sy + cy / total
+            gz0 = sz + cz / total
+            centroid_out[i, 0] = gx0
+            centroid_out[i, 1] = gy0
+            centroid_out[i, 2] = gz0
+            m = mass[i]
+            c = moments[i]
+            for row in range(3):
+                for col in range(3):
+                    terms_out[i, 3 * row + col] = m * (r[row, 0] * c[0, col] + r[row, 1] * c[1, col]
+                                                       + r[row, 2] * c[2, col])
+            # k_i scales R_i and c_i once per group, so a member's goal costs no more
+            k = 1.0 if group_weight is None else group_weight[i]
+            r00, r01, r02 = k * r[0, 0], k * r[0, 1], k * r[0, 2]
+            r10, r11, r12 = k * r[1, 0], k * r[1, 1], k * r[1, 2]
+            r20, r21, r22 = k * r[2, 0], k * r[2, 1], k * r[2, 2]
+            gx0 *= k
+            gy0 *= k
+            gz0 *= k
+            for e in range(start, stop):
+                j = target[e]  # the member, or its block's spare row (no branch to mispredict)
+                ox, oy, oz = offsets[e, 0], offsets[e, 1], offsets[e, 2]
+                # c_i first: with contraction each component is three fused multiply-adds
+                goal_sum[j, 0] += gx0 + r00 * ox + r01 * oy + r02 * oz
+                goal_sum[j, 1] += gy0 + r10 * ox + r11 * oy + r12 * oz
+                goal_sum[j, 2] += gz0 + r20 * ox + r21 * oy + r22 * oz
+            if left_out[i]:  # a member for _gather_goals
+                f = frame_out[i]
+                f[0], f[1], f[2], f[3], f[4], f[5] = r00, r01, r02, r10, r11, r12
+                f[6], f[7], f[8], f[9], f[10], f[11] = r20, r21, r22, gx0, gy0, gz0
+
+
+@njit(cache=True, fastmath={"contract"})
+def _gather_goals(offsets: np.ndarray, split: Partition, frame: np.ndarray,
+                  goal_sum: np.ndarray) -> None:
+    """goal_sum[j] = Σ_i k_i (R_i (x̄_j - c̄_i) + c_i) for the members j that
+    :func:`_match_groups` left out (``split.columns``): over their entries (i, j) in
+    increasing i, the scatter's order; ``frame`` from :func:`_match_groups`."""
+    for k in prange(split.columns.shape[0]):
+        gx = 0.0
+        gy = 0.0
+        gz = 0.0
+        for n in range(split.ptr[k], split.ptr[k + 1]):
+            f = frame[split.rows[n]]
+            e = split.entries[n]
             ox, oy, oz = offsets[e, 0], offsets[e, 1], offsets[e, 2]
-            a00 += terms[j, 0] + px * ox
-            a01 += terms[j, 1] + px * oy
-            a02 += terms[j, 2] + px * oz
-            a10 += terms[j, 3] + py * ox
-            a11 += terms[j, 4] + py * oy
-            a12 += terms[j, 5] + py * oz
-            a20 += terms[j, 6] + pz * ox
-            a21 += terms[j, 7] + pz * oy
-            a22 += terms[j, 8] + pz * oz
-        total = group_mass[i]
-        quat = q_out[i]
-        for d in range(4):
-            quat[d] = q_in[i, d]
-        r = rot[i]
-        _extract_rotation(a00, a01, a02, a10, a11, a12, a20, a21, a22, quat, rotation_iterations,
-                          r, have_rot)
-        gx0 = sx + cx / total
-        gy0 = sy + cy / total
-        gz0 = sz + cz / total
-        centroid_out[i, 0] = gx0
-        centroid_out[i, 1] = gy0
-        centroid_out[i, 2] = gz0
-        m = mass[i]
-        c = moments[i]
-        for row in range(3):
-            for col in range(3):
-                terms_out[i, 3 * row + col] = m * (r[row, 0] * c[0, col] + r[row, 1] * c[1, col]
-                                                   + r[row, 2] * c[2, col])
-        # scatter the goals k_i g_ij = k_i (R_i (x̄_j - c̄_i) + c_i) of the members (serial
-        # kernel); k_i scales R_i and c_i once per group, so a member costs no more
-        k = 1.0 if group_weight is None else group_weight[i]
-        r00, r01, r02 = k * r[0, 0], k * r[0, 1], k * r[0, 2]
-        r10, r11, r12 = k * r[1, 0], k * r[1, 1], k * r[1, 2]
-        r20, r21, r22 = k * r[2, 0], k * r[2, 1], k * r[2, 2]
-        gx0 *= k
-        gy0 *= k
-        gz0 *= k
-        for e in range(start, stop):
-            j = group_idx[e]
-            ox, oy, oz = offsets[e, 0], offsets[e, 1], offsets[e, 2]
-            # c_i first: with contraction each component is three fused multiply-adds
-            goal_sum[j, 0] += gx0 + r00 * ox + r01 * oy + r02 * oz
-            goal_sum[j, 1] += gy0 + r10 * ox + r11 * oy + r12 * oz
-            goal_sum[j, 2] += gz0 + r20 * ox + r21 * oy + r22 * oz
+            # the scatter's expression: with contraction, three fused multiply-adds each
+            gx += f[9] + f[0] * ox + f[1] * oy + f[2] * oz
+            gy += f[10] + f[3] * ox + f[4] * oy + f[5] * oz
+            gz += f[11] + f[6] * ox + f[7] * oy + f[8] * oz
+        j = split.columns[k]
+        goal_sum[j, 0] = gx
+        goal_sum[j, 1] = gy
+        goal_sum[j, 2] = gz
 
 
 @njit(cache=True)
@@ -296,7 +341,7 @@ def _project_particles(x_pred: np.ndarray, goal_sum: np.ndarray, weight_sum: np.
 
     Particle j sits in the groups of itself and its neighbours (groups are symmetric); its
     goals g_ij, each times its group's weight k_i, are summed in ``goal_sum[j]`` by
-    :func:`_match_groups`, and ``weight_sum[j]`` = Σ_i k_i over those groups (with unit
+    :func:`_gather_goals`, and ``weight_sum[j]`` = Σ_i k_i over those groups (with unit
     weights: the group count).  Per unit mass its energy is ½ a |x - x̃|²
     + ½ k_s Σ_i k_i |x - g_ij|² + ½ k_t |x - x̄_j|² + ½ Σ_touch k |x - anchor|² (a = 1/h²,
     k_s = ``shape_weight``, k = 1/compliance), minimised in closed form;
@@ -420,6 +465,22 @@ def _first_iterate(x_pred: np.ndarray, rest: np.ndarray, inertia_weight: float,
             x_out[j, d] = (inertia_weight * x_pred[j, d] + tether_weight * rest[j, d]) * inv
 
 
+class Partition(NamedTuple):
+    """Rows of a scatter (groups, faces) in blocks, one thread each, and the columns
+    (members, corners) that rows of two blocks write: those are gathered instead, in row
+    order.  Built by ``dual_model_sim.threads.partition``; one block and no columns is the
+    serial scatter."""
+
+    blocks: np.ndarray    # (B + 1,) uint64 row starts of the blocks
+    boundary: np.ndarray  # (C,) uint8 1 for a column written from two blocks
+    targets: np.ndarray   # (E,) uint32 column of each entry, or C + its block for a boundary one
+    left_out: np.ndarray  # (R,) uint8 1 for a row with an entry in a boundary column
+    columns: np.ndarray   # (K,) uint32 those columns
+    ptr: np.ndarray       # (K + 1,) uint64 CSR of their entries, rows ascending
+    rows: np.ndarray      # (M,) uint32 row of each entry
+    entries: np.ndarray   # (M,) uint64 position of each entry in the scatter's CSR
+
+
 class State(NamedTuple):
     """What a step advances, in place (the solver's internal particle order)."""
 
@@ -437,7 +498,8 @@ class Groups(NamedTuple):
     moments: np.ndarray     # (P, 3, 3) rest ellipsoid moments per unit mass C_j, m²
     centre: np.ndarray      # (3,) fixed reference point (the rest centroid), m
     ptr: np.ndarray         # (P + 1,) uint64 CSR row starts: group i = idx[ptr[i]:ptr[i + 1]]
-    idx: np.ndarray         # (E,) uint32 members (particle i and its graph neighbours)
+    idx: np.ndarray         # (E,) uint32 members (particle i and its graph neighbours), sorted
+    split: Partition        # the groups' blocks for the threads (one block: serial)
     offsets: np.ndarray     # (E, 3) rest offsets x̄_j - c̄_i of each member, m
     group_mass: np.ndarray  # (P,) total member mass of each group, kg
     weight: np.ndarray      # (P,) group stiffness per unit member mass k_i, s⁻²
@@ -476,7 +538,8 @@ class Work(NamedTuple):
     x_next: np.ndarray        # (P, 3)
     touch_target: np.ndarray  # (P, 3) Σ k·goal of the links on each particle
     centroid: np.ndarray      # (P, 3)
-    goal_sum: np.ndarray      # (P, 3)
+    goal_sum: np.ndarray      # (P + B, 3): B spare rows, one per block of groups.split
+    frame: np.ndarray         # (P, 12) k R | k c of each group ((0, 12): no boundary)
     q_start: np.ndarray       # (P, 4)
     q_iter: np.ndarray        # (P, 4)
     q_next: np.ndarray        # (P, 4)
@@ -526,7 +589,8 @@ def _integrate(state: State, groups: Groups, links: Links, settings: Settings, w
             # from the 2nd iteration on, rot holds the matrices of q_cur (written last time)
             _match_groups(t_cur, mass, moments, centre, group_ptr, group_idx, offsets,
                           group_mass, q_cur, settings.rotation_iterations, it > 0, q_new, rot,
-                          centroid, t_new, goal_sum, group_weight)
+                          centroid, t_new, goal_sum, groups.split, work.frame, group_weight)
+            _gather_goals(offsets, groups.split, work.frame, goal_sum)
             if has_links:
                 _touch_terms(q_new, links.particle, links.offset, links.target, links.weight,
                              touch_weight, touch_target)
@@ -638,7 +702,7 @@ def _bone_transforms(x: np.ndarray, q: np.ndarray, rest: np.ndarray, out: np.nda
     R_j (p - x̄_j) + x_j - p.  At the identity pose every entry is exactly 0, so skinning
     the rest pose returns the rest vertices bitwise.
     """
-    for j in range(x.shape[0]):
+    for j in prange(x.shape[0]):
         r = _quat_matrix(q[j, 0], q[j, 1], q[j, 2], q[j, 3])
         for row in range(3):
             r0, r1, r2 = r[3 * row], r[3 * row + 1], r[3 * row + 2]
@@ -670,14 +734,14 @@ def _skin_vertices_split(rest: np.ndarray, single_vertex: np.ndarray, single_bon
     skin ~90 % of their vertices to one particle.  The influences are a compact CSR
     without padding (the kernel is memory bound).  float32 throughout.
     """
-    for s in range(single_vertex.shape[0]):
+    for s in prange(single_vertex.shape[0]):
         v = single_vertex[s]
         j = single_bone[s]
         px, py, pz = rest[v, 0], rest[v, 1], rest[v, 2]
         out[v, 0] = px + (bones[j, 0, 0] * px + bones[j, 0, 1] * py + bones[j, 0, 2] * pz + bones[j, 0, 3])
         out[v, 1] = py + (bones[j, 1, 0] * px + bones[j, 1, 1] * py + bones[j, 1, 2] * pz + bones[j, 1, 3])
         out[v, 2] = pz + (bones[j, 2, 0] * px + bones[j, 2, 1] * py + bones[j, 2, 2] * pz + bones[j, 2, 3])
-    for r in range(multi_vertex.shape[0]):
+    for r in prange(multi_vertex.shape[0]):
         v = multi_vertex[r]
         px, py, pz = rest[v, 0], rest[v, 1], rest[v, 2]
         dx = np.float32(0.0)
@@ -705,7 +769,7 @@ def _skin_vertices_normals(rest: np.ndarray, rest_normals: np.ndarray, ptr: np.n
     the faces; equal to the mesh normals at rest and under rigid motions, close to them
     under smooth deformation.
     """
-    for v in range(rest.shape[0]):
+    for v in prange(rest.shape[0]):
         px, py, pz = rest[v, 0], rest[v, 1], rest[v, 2]
         nx, ny, nz = rest_normals[v, 0], rest_normals[v, 1], rest_normals[v, 2]
         dx = np.float32(0.0)
@@ -738,22 +802,26 @@ def _unit(x, y, z):
 
 
 @njit(cache=True, inline="always")
+def _face_normal(vertices: np.ndarray, a: int, b: int, c: int):
+    """(b - a) x (c - a): the face's unit normal times twice its area."""
+    ax, ay, az = vertices[a, 0], vertices[a, 1], vertices[a, 2]
+    ux = vertices[b, 0] - ax
+    uy = vertices[b, 1] - ay
+    uz = vertices[b, 2] - az
+    vx = vertices[c, 0] - ax
+    vy = vertices[c, 1] - ay
+    vz = vertices[c, 2] - az
+    return uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+
+
+@njit(cache=True, inline="always")
 def _add_face_normals(vertices: np.ndarray, faces: np.ndarray, out: np.ndarray) -> None:
     """Add each face's (b - a) x (c - a), its normal times twice its area, to its corners."""
     for f in range(faces.shape[0]):
         a = faces[f, 0]
         b = faces[f, 1]
         c = faces[f, 2]
-        ax, ay, az = vertices[a, 0], vertices[a, 1], vertices[a, 2]
-        ux = vertices[b, 0] - ax
-        uy = vertices[b, 1] - ay
-        uz = vertices[b, 2] - az
-        vx = vertices[c, 0] - ax
-        vy = vertices[c, 1] - ay
-        vz = vertices[c, 2] - az
-        nx = uy * vz - uz * vy
-        ny = uz * vx - ux * vz
-        nz = ux * vy - uy * vx
+        nx, ny, nz = _face_normal(vertices, a, b, c)
         out[a, 0] += nx
         out[a, 1] += ny
         out[a, 2] += nz
@@ -763,6 +831,35 @@ def _add_face_normals(vertices: np.ndarray, faces: np.ndarray, out: np.ndarray) 
         out[c, 0] += nx
         out[c, 1] += ny
         out[c, 2] += nz
+
+
+@njit(cache=True, inline="always")
+def _add_face_normals_in_blocks(vertices: np.ndarray, faces: np.ndarray, split: Partition,
+                                face_normals: np.ndarray, out: np.ndarray) -> None:
+    """:func:`_add_face_normals` in the blocks of ``split``, one thread each, leaving out the
+    corners with faces in two blocks; the normals of their faces go to ``face_normals``."""
+    boundary = split.boundary
+    blocks = split.blocks
+    for block in prange(blocks.shape[0] - 1):
+        for f in range(blocks[block], blocks[block + 1]):
+            a = faces[f, 0]
+            b = faces[f, 1]
+            c = faces[f, 2]
+            nx, ny, nz = _face_normal(vertices, a, b, c)
+            if boundary[a] or boundary[b] or boundary[c]:
+                face_normals[f, 0], face_normals[f, 1], face_normals[f, 2] = nx, ny, nz
+            if not boundary[a]:
+                out[a, 0] += nx
+                out[a, 1] += ny
+                out[a, 2] += nz
+            if not boundary[b]:
+                out[b, 0] += nx
+                out[b, 1] += ny
+                out[b, 2] += nz
+            if not boundary[c]:
+                out[c, 0] += nx
+                out[c, 1] += ny
+                out[c, 2] += nz
 
 
 @njit(cache=True, nogil=True, fastmath={"contract"})
@@ -784,7 +881,8 @@ def _vertex_normals(vertices: np.ndarray, faces: np.ndarray, out: np.ndarray) ->
 @njit(cache=True, nogil=True, fastmath={"contract"})
 def _mesh_normals(vertices: np.ndarray, faces: np.ndarray, open_vertices: np.ndarray,
                   rigid_vertices: np.ndarray, rigid_bone: np.ndarray, rest_normals: np.ndarray,
-                  bones: np.ndarray, out: np.ndarray) -> None:
+                  bones: np.ndarray, out: np.ndarray, split: Partition,
+                  face_normals: np.ndarray) -> None:
     """Area-weighted unit vertex normals of the deformed mesh; rigid fans by rotation.
 
     A vertex whose whole fan (every face around it) has all its corners skinned to one
@@ -796,17 +894,38 @@ def _mesh_normals(vertices: np.ndarray, faces: np.ndarray, open_vertices: np.nda
     corners may be left out; what a face adds to a rigid-fan corner is overwritten).
     Two branch-free lists: whether a vertex is in a rigid fan is not predictable.
     Equal to :func:`_vertex_normals` over all faces up to float32 rounding.
+
+    The faces are scattered in the blocks of ``split`` (one block: serial), one thread
+    each (in the parallel twin; the serial kernel scatters them in order).  A corner with
+    faces in two blocks (``split.boundary``) is not scattered to: each face then writes
+    its normal to ``face_normals`` (F, 3), and those corners sum their faces' in face
+    order afterwards, the scatter's order, so the result is bitwise the same for any
+    partition (the serial kernel reads neither ``split`` nor ``face_normals``).
     """
-    for k in range(open_vertices.shape[0]):
+    for k in prange(open_vertices.shape[0]):
         v = open_vertices[k]
         out[v, 0] = 0.0
         out[v, 1] = 0.0
         out[v, 2] = 0.0
-    _add_face_normals(vertices, faces, out)
-    for k in range(open_vertices.shape[0]):
+    if _TWIN:
+        _add_face_normals_in_blocks(vertices, faces, split, face_normals, out)
+    else:
+        _add_face_normals(vertices, faces, out)
+    for k in prange(split.columns.shape[0]):
+        v = split.columns[k]
+        nx = np.float32(0.0)
+        ny = np.float32(0.0)
+        nz = np.float32(0.0)
+        for n in range(split.ptr[k], split.ptr[k + 1]):
+            f = split.rows[n]
+            nx += face_normals[f, 0]
+            ny += face_normals[f, 1]
+            nz += face_normals[f, 2]
+        out[v, 0], out[v, 1], out[v, 2] = nx, ny, nz
+    for k in prange(open_vertices.shape[0]):
         v = open_vertices[k]
         out[v, 0], out[v, 1], out[v, 2] = _unit(out[v, 0], out[v, 1], out[v, 2])
-    for k in range(rigid_vertices.shape[0]):
+    for k in prange(rigid_vertices.shape[0]):
         v = rigid_vertices[k]
         j = rigid_bone[k]
         px, py, pz = rest_normals[v, 0], rest_normals[v, 1], rest_normals[v, 2]
@@ -814,3 +933,43 @@ def _mesh_normals(vertices: np.ndarray, faces: np.ndarray, open_vertices: np.nda
             px + (bones[j, 0, 0] * px + bones[j, 0, 1] * py + bones[j, 0, 2] * pz),
             py + (bones[j, 1, 0] * px + bones[j, 1, 1] * py + bones[j, 1, 2] * pz),
             pz + (bones[j, 2, 0] * px + bones[j, 2, 1] * py + bones[j, 2, 2] * pz))
+
+
+# --------------------------------------------------------------------------- parallel twins
+
+#: Kernels with loops that may run in parallel (``prange``), and the kernels that call them.
+_PARALLEL = ("_predict", "_first_iterate", "_member_terms", "_match_groups", "_gather_goals",
+             "_project_particles", "_update_velocities", "_bone_transforms",
+             "_skin_vertices_split", "_skin_vertices_normals", "_mesh_normals", "_integrate",
+             "_touch_terms")
+_CALLERS = ()
+
+
+def _parallel_twins() -> SimpleNamespace:
+    """The kernels of :data:`_PARALLEL` compiled with ``parallel=True``, and their callers
+    calling those.
+
+    Each twin is the same code with its own globals and its own name (``*_parallel``: its
+    own entry in numba's cache).  No iteration of a parallel loop writes what another
+    one writes or reads (the scatters run in the blocks of a :class:`Partition`), so the
+    twins' results do not depend on the number of threads and equal the serial kernels'
+    bitwise.  Call them with ``numba.set_num_threads`` set in the calling thread.
+    """
+    namespace = dict(globals())
+    namespace["_TWIN"] = True
+    twins = {}
+    for name in _PARALLEL + _CALLERS:
+        kernel = globals()[name]
+        f = kernel.py_func
+        copy = types.FunctionType(f.__code__, namespace, f.__name__, f.__defaults__, f.__closure__)
+        copy.__qualname__ = f"{f.__qualname__}_parallel"
+        copy.__doc__ = f.__doc__
+        options = dict(kernel.targetoptions, parallel=name in _PARALLEL)
+        options.pop("nopython", None)  # implied by njit
+        twins[name] = njit(cache=True, **options)(copy)
+    namespace.update(twins)
+    return SimpleNamespace(**twins)
+
+
+#: Parallel twins of the kernels (``parallel._integrate``, ``parallel._mesh_normals``, ...).
+parallel = _parallel_twins()

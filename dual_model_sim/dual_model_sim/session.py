@@ -369,7 +369,8 @@ class SimSession:
         self.pin_report: dict[str, list[str]] = {"kept": [], "dropped": []}
         self._step_index = 0
         self._applied: list[list[Any]] = []
-        #: Numba threads of the simulation (recorded with each new model for replays).
+        #: The ``threads`` the simulations are made with (0: auto), recorded with each new
+        #: model; the results are bitwise the same on any count.
         self.threads = 1
         self._step_seconds: deque[float] = deque(maxlen=600)
         self._frame_times: deque[float] = deque(maxlen=2000)

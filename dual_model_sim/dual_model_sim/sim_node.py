@@ -20,6 +20,7 @@ thread) is the one place that mutates the solver.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import re
 import sys
@@ -112,12 +113,13 @@ PARAMETERS: list[tuple[str, Any, ParameterDescriptor]] = [
         _INT, low=1, high=100000, read_only=True)),
     ("diagnostics_period_s", 1.0, _descriptor(
         "Period of /diagnostics [s]", _DOUBLE, low=0.05, high=60.0, read_only=True)),
-    ("threads", 1, _descriptor(
-        "Numba threads of the solver kernels and BLAS threads (process-wide); 0 = numba's default "
-        "(one per core) and one BLAS thread. "
-        "One thread avoids the spin-waits of an oversubscribed pool: a 300-particle step took "
-        "0.33 ms on one thread and 53 ms on two threads of a busy two-core machine",
-        _INT, low=0, high=256, read_only=True)),
+    ("threads", 0, _descriptor(
+        "Threads of the solver's step (bitwise the same result on any). 0 = auto: one on a "
+        "model under 8 000 particles, and on a larger one whichever of one and all cores the "
+        "sim times faster where it runs, timed again every 600 steps (on an idle two-core "
+        "machine two threads made a 20 000-particle step ~1.8x faster; with a core busy "
+        "elsewhere, slower than one). N = at most N, never more than the cores. BLAS: one "
+        "thread, or N", _INT, low=0, high=256, read_only=True)),
     ("pin_reattach_factor", 1.5, _descriptor(
         "On a new model version a pin is re-attached to the nearest new particle if that lies within "
         "this many median graph edge lengths of the pinned rest point; else it is dropped and reported",
@@ -140,15 +142,10 @@ PARAMETERS: list[tuple[str, Any, ParameterDescriptor]] = [
 ]
 
 
-def _set_threads(threads: int) -> int:
-    """Set the numba and BLAS thread counts (0 = leave numba's default, BLAS on one
-    thread); the numba count in effect."""
-    import numba
-
-    if threads > 0:
-        numba.set_num_threads(min(int(threads), numba.config.NUMBA_NUM_THREADS))
+def _limit_blas(threads: int) -> int:
+    """One BLAS thread (or ``threads``); the solver's own threads are set per step."""
     limit_blas_threads(max(1, int(threads)))
-    return int(numba.get_num_threads())
+    return int(threads)
 
 
 def _material_problem(name: str, value: Any) -> str | None:
@@ -195,7 +192,10 @@ class SimNode(Node):
             raise ValueError("invalid solver parameters: " + "; ".join(problems))
         if values["step_clock"] not in ("thread", "timer"):
             raise ValueError(f"step_clock must be 'thread' or 'timer', got {values['step_clock']!r}")
-        self._threads = _set_threads(values["threads"])
+        self._threads = _limit_blas(values["threads"])
+        real_solver = simulation_factory is Simulation
+        if real_solver:
+            simulation_factory = functools.partial(Simulation, threads=self._threads)
         self._frame_id: str = values["frame_id"]
         self._rate_hz: float = values["rate_hz"]
         self._step_clock: str = values["step_clock"]
@@ -234,9 +234,9 @@ class SimNode(Node):
         self.add_post_set_parameters_callback(self._after_set_parameters)
         if self._pacer is not None:
             self._pacer.start()
-        self.session.start(warm_up=warm_up if simulation_factory is Simulation else None)
+        self.session.start(warm_up=warm_up if real_solver else None)
         self.get_logger().info(f"sim ready at {self._rate_hz:g} Hz ({self._step_clock} clock, "
-                               f"{self._threads} solver thread(s)), waiting for {names.DUAL_MODEL}")
+                               f"{self._threads or 'auto'} solver thread(s)), waiting for {names.DUAL_MODEL}")
 
     # ------------------------------------------------------------------ parameters
 

@@ -14,11 +14,13 @@ them rather than copies; the builder's twins are explained at the kernels.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from msgs_py.model_file import DualModel
 
-from . import kernels
+from . import kernels, threads as _threads
 
 NORMALS = ("mesh", "skinned")
 _NO_BONE = np.uint32(0xFFFFFFFF)
@@ -40,6 +42,11 @@ class Skinner:
         ``"mesh"`` (default): area-weighted normals of the deformed triangles.
         ``"skinned"``: the rest normals turned by each vertex's blended rotation (no pass
         over the faces; exact at rest and under rigid motions, approximate under bending).
+    threads : int, keyword-only
+        Threads of the skinning kernels: 1 (default) the serial kernels, more their
+        parallel twins (bitwise the same result), 0 auto: one on a small mesh, and on a
+        large one whichever of one and all cores it times faster (see
+        :mod:`dual_model_sim.threads`).  At most the available cores.
 
     Attributes
     ----------
@@ -49,9 +56,12 @@ class Skinner:
         Weight of each influence, rows sum to 1 (padding: 0).
     counts : (V,) int32
         Real influences per vertex.
+    max_threads : int
+        Most threads the skinning runs on (:attr:`threads`: the next one's).
     """
 
-    def __init__(self, model: DualModel, *, k: int = 8, normals: str = "mesh") -> None:
+    def __init__(self, model: DualModel, *, k: int = 8, normals: str = "mesh",
+                 threads: int = 1) -> None:
         if normals not in NORMALS:
             raise ValueError(f"normals must be one of {NORMALS}, got {normals!r}")
         self.normals_mode = normals
@@ -102,6 +112,29 @@ class Skinner:
         self._rigid_bone = rigid_bone[rigid]
         self._open_vertices = np.flatnonzero(~rigid).astype(np.uint32)
         self._open_faces = _interleave_faces(open_faces)
+        #: Most threads a skinning may run on (``threads``, or auto's choice by size).
+        self.max_threads = _threads.resolve(threads, n_vertices, _threads.AUTO_MIN_VERTICES)
+        #: Auto on a large mesh: times one thread against ``max_threads`` where it runs.
+        self.adaptive = (_threads.Adaptive(self.max_threads)
+                         if threads == _threads.AUTO and self.max_threads > 1 else None)
+        # the mesh-normal kernel's lists per thread count; the parallel twin runs the
+        # rigid-fan kernel with every vertex open where rigid fans are not worth it
+        self._normals = {1: (self._open_faces, self._open_vertices, self._rigid_vertices,
+                             self._rigid_bone)}
+        if self.max_threads > 1:
+            self._normals[self.max_threads] = self._normals[1] if self._use_rigid_fans else (
+                self._kernel_faces, np.arange(n_vertices, dtype=np.uint32),
+                np.zeros(0, dtype=np.uint32), np.zeros(0, dtype=np.uint32))
+        self._face_normals = {}
+        for t, (faces, *_) in self._normals.items():
+            split = _threads.partition(np.arange(0, 3 * faces.shape[0] + 1, 3), faces.reshape(-1),
+                                       n_vertices, t)
+            self._face_normals[t] = (split, np.empty((faces.shape[0] if t > 1 else 0, 3), np.float32))
+
+    @property
+    def threads(self) -> int:
+        """Threads the next skinning runs on (bitwise the same result on any)."""
+        return self.max_threads if self.adaptive is None else self.adaptive.threads
 
     @property
     def n_vertices(self) -> int:
@@ -139,20 +172,26 @@ class Skinner:
         else:
             vertices = _checked_out(out[0], self.n_vertices, "out vertices")
             normals = _checked_out(out[1], self.n_vertices, "out normals")
-        kernels._bone_transforms(x, q, self._rest_particles, self._bones)
+        threads = self.threads
+        run = kernels if threads == 1 else kernels.parallel
+        if threads > 1:
+            _threads.use(threads)
+        start = time.perf_counter()
+        run._bone_transforms(x, q, self._rest_particles, self._bones)
         if self.normals_mode == "skinned":
-            kernels._skin_vertices_normals(self._rest_vertices, self._rest_normals, self._ptr,
-                                           self._idx, self._w, self._bones, vertices, normals)
+            run._skin_vertices_normals(self._rest_vertices, self._rest_normals, self._ptr,
+                                       self._idx, self._w, self._bones, vertices, normals)
         else:
-            kernels._skin_vertices_split(self._rest_vertices, self._single_vertex, self._single_bone,
-                                         self._multi_vertex, self._multi_ptr, self._multi_idx,
-                                         self._multi_w, self._bones, vertices)
-            if self._use_rigid_fans:
-                kernels._mesh_normals(vertices, self._open_faces, self._open_vertices,
-                                      self._rigid_vertices, self._rigid_bone, self._rest_normals,
-                                      self._bones, normals)
+            run._skin_vertices_split(self._rest_vertices, self._single_vertex, self._single_bone,
+                                     self._multi_vertex, self._multi_ptr, self._multi_idx,
+                                     self._multi_w, self._bones, vertices)
+            if self._use_rigid_fans or threads > 1:
+                run._mesh_normals(vertices, *self._normals[threads], self._rest_normals,
+                                  self._bones, normals, *self._face_normals[threads])
             else:
                 kernels._vertex_normals(vertices, self._kernel_faces, normals)
+        if self.adaptive is not None:
+            self.adaptive.record(time.perf_counter() - start)
         return vertices, normals
 
     @property

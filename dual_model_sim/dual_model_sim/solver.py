@@ -45,7 +45,7 @@ import numpy as np
 
 from msgs_py.model_file import DualModel
 
-from . import kernels, materials
+from . import kernels, materials, threads as _threads
 from .params import MIN_COMPLIANCE, SolverParams, validate
 
 #: Density used for particle masses (kg/m³, myocardium ~1060): masses, energies and the
@@ -161,6 +161,11 @@ class Simulation:
         ``origin``, ``direction``.
     params : SolverParams, optional
         Validated on entry (``ValueError`` listing every problem).
+    threads : int, keyword-only
+        Threads of the step: 1 (default) the serial kernels, more their parallel twins
+        (bitwise the same result), 0 auto: one on a small model, and on a large one
+        whichever of one and all cores it times faster (see :mod:`dual_model_sim.threads`).
+        At most the available cores.
 
     Attributes
     ----------
@@ -170,7 +175,8 @@ class Simulation:
         Current orientations relative to rest, xyzw (a copy).
     """
 
-    def __init__(self, model: DualModel, params: SolverParams | None = None) -> None:
+    def __init__(self, model: DualModel, params: SolverParams | None = None, *,
+                 threads: int = 1) -> None:
         params = SolverParams() if params is None else params
         _check_params(params)
         self._params = params
@@ -181,6 +187,11 @@ class Simulation:
         if not np.all(np.isfinite(rest)):
             raise ValueError("model particles contain NaN or inf")
         n = rest.shape[0]
+        #: Most threads a step may run on (``threads``, or auto's choice by size).
+        self.max_threads = _threads.resolve(threads, n, _threads.AUTO_MIN_PARTICLES)
+        #: Auto on a large model: times one thread against ``max_threads`` where it runs.
+        self.adaptive = (_threads.Adaptive(self.max_threads)
+                         if threads == _threads.AUTO and self.max_threads > 1 else None)
         mass, moments = particle_mass_and_moments(model)
         # model order, for the accessors
         self._rest_model = rest
@@ -197,6 +208,9 @@ class Simulation:
         self._moments = np.ascontiguousarray(moments[self._order])
         edges = np.asarray(model.edges, dtype=np.int64).reshape(-1, 2)
         self._group_ptr, self._group_idx, _ = build_groups(self._rank[edges] if edges.size else edges, n)
+        # the groups' blocks: one (serial), and one per thread for the parallel kernels
+        self._splits = {t: _threads.partition(self._group_ptr, self._group_idx, n, t)
+                        for t in {1, self.max_threads}}
         self._offsets = np.empty((self._group_idx.shape[0], 3))
         self._rest_centroid = np.empty((n, 3))
         self._group_mass = np.empty(n)
@@ -217,7 +231,9 @@ class Simulation:
         self._state = kernels.State(self._x, self._v, self._q, self._w)
         self._work = kernels.Work(
             x_start=np.empty((n, 3)), x_pred=np.empty((n, 3)), x_next=np.empty((n, 3)),
-            touch_target=np.zeros((n, 3)), centroid=np.empty((n, 3)), goal_sum=np.empty((n, 3)),
+            touch_target=np.zeros((n, 3)), centroid=np.empty((n, 3)),
+            goal_sum=np.empty((n + self._splits[self.max_threads].blocks.shape[0] - 1, 3)),
+            frame=np.empty((n if self.max_threads > 1 else 0, 12)),
             q_start=np.empty((n, 4)), q_iter=np.empty((n, 4)), q_next=np.empty((n, 4)),
             # per particle: m Q C (9) | m (x - centre) (3)
             terms_a=np.empty((n, 12)), terms_b=np.empty((n, 12)), rot=np.empty((n, 3, 3)),
@@ -233,6 +249,11 @@ class Simulation:
     @property
     def n_particles(self) -> int:
         return int(self._rest.shape[0])
+
+    @property
+    def threads(self) -> int:
+        """Threads the next step runs on (bitwise the same result on any)."""
+        return self.max_threads if self.adaptive is None else self.adaptive.threads
 
     @property
     def params(self) -> SolverParams:
@@ -364,8 +385,10 @@ class Simulation:
         self._groups = kernels.Groups(
             rest=self._rest, mass=self._mass, moments=self._moments, centre=self._centre,
             ptr=self._group_ptr.astype(np.uint64), idx=self._group_idx.astype(np.uint32),
-            offsets=self._offsets, group_mass=self._group_mass, weight=weight,
-            weight_sum=weight_sum)
+            split=self._splits[1], offsets=self._offsets, group_mass=self._group_mass,
+            weight=weight, weight_sum=weight_sum)
+        self._groups_by_threads = {t: self._groups._replace(split=split)
+                                   for t, split in self._splits.items()}
         self._links_dirty = True
 
     # ------------------------------------------------------------------ measures
@@ -579,7 +602,14 @@ class Simulation:
             tether_weight=1.0 / max(prm.tether_compliance, MIN_COMPLIANCE) if prm.tether else 0.0,
             decay=math.exp(-prm.damping * h), max_speed=float(prm.max_speed),
             max_angular_speed=float(prm.max_angular_speed))
-        kernels._integrate(self._state, self._groups, self._links, settings, work)
+        threads = self.threads
+        if threads > 1:
+            _threads.use(threads)
+        kernel_start = time.perf_counter()
+        (kernels if threads == 1 else kernels.parallel)._integrate(
+            self._state, self._groups_by_threads[threads], self._links, settings, work)
+        if self.adaptive is not None:
+            self.adaptive.record(time.perf_counter() - kernel_start)
         limit = self._params.divergence_factor * self._radius
         code, energy, max_speed, max_angular_speed = kernels._health(
             self._x, self._q, self._v, self._w, self._mass, self._centre, limit, work.speed,

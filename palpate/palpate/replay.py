@@ -145,8 +145,9 @@ def replay_recording(path: str | Path, *, on_frame: Any = None) -> ReplayResult:
                 version = int(call[1])
                 if version not in models:
                     raise ValueError(f"recording {path}: model version {version} is applied but not recorded")
-                _set_threads(int(call[3]) if len(call) > 3 else 1)
-                sim = Simulation(models[version], params_from_json(call[2]))
+                # the threads the sim was given (0: auto); every count gives the same bits
+                threads = int(call[3]) if len(call) > 3 else 1
+                sim = Simulation(models[version], params_from_json(call[2]), threads=max(0, threads))
             elif sim is not None:
                 _apply(sim, call)
         if sim is None:
@@ -166,12 +167,6 @@ def replay_recording(path: str | Path, *, on_frame: Any = None) -> ReplayResult:
             on_frame(record["step"], models[version], sim.positions, sim.orientations)
     result.seconds = time.perf_counter() - start
     return result
-
-
-def _set_threads(threads: int) -> None:
-    import numba  # the sim's kernels use numba's pool: replay with the thread count recorded
-
-    numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
 
 
 def replay(argv: Sequence[str] | None = None) -> int:

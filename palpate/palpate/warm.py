@@ -35,6 +35,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import IO, Any
 
 from numba.core import event
@@ -115,6 +116,10 @@ def unreached_kernels() -> list[str]:
         for name, value in vars(module).items():
             if isinstance(value, Dispatcher) and value.py_func.__module__ == module.__name__:
                 dispatchers[f"{module.__name__}.{name}"] = value
+            elif isinstance(value, SimpleNamespace):  # kernels.parallel: the parallel twins
+                for twin, kernel in vars(value).items():
+                    if isinstance(kernel, Dispatcher):
+                        dispatchers[f"{module.__name__}.{name}.{twin}"] = kernel
     called = set()
     for dispatcher in dispatchers.values():
         called.update(dispatcher.py_func.__code__.co_names)
@@ -149,7 +154,7 @@ def _apply(sim: Any, event_: Any) -> None:
         sim.unpin(event_.touch_id)
 
 
-def _skin_every_way(model: Any, positions: Any, orientations: Any) -> None:
+def _skin_every_way(model: Any, positions: Any, orientations: Any, *, threads: int = 1) -> None:
     """Each skinning kernel once: both normal modes, with and without rigid fans."""
     from dual_model_sim import skinning
 
@@ -160,9 +165,22 @@ def _skin_every_way(model: Any, positions: Any, orientations: Any) -> None:
             # nor MM-WHS 1002's uses them): both choices are forced here.
             skinning.RIGID_FAN_MAX_OPEN = share
             for normals in skinning.NORMALS:
-                skinning.Skinner(model, normals=normals).skin(positions, orientations)
+                skinning.Skinner(model, normals=normals, threads=threads).skin(positions, orientations)
     finally:
         skinning.RIGID_FAN_MAX_OPEN = chosen
+
+
+def _parallel_kernels(model: Any) -> None:
+    """The kernels' parallel twins, which ``threads=0`` picks for big models (and an
+    explicit ``threads`` above 1): a step with a touch, and each skinning path."""
+    from dual_model_sim.solver import Simulation
+
+    sim = Simulation(model, threads=2)
+    grab = model.particles[0]
+    sim.touch_begin("warm", grab)
+    sim.touch_move("warm", grab + 1e-4)
+    sim.step()
+    _skin_every_way(model, sim.positions, sim.orientations, threads=2)
 
 
 def _play_demo(model: Any, *, frames_hz: float = 30.0) -> list[Any]:
@@ -210,6 +228,7 @@ def warm(*, phantom_scale: float = 1.0, progress: Callable[[str], None] | None =
     WarmReport
     """
     from dual_model_builder import cut, mesh_reduce, phantom, pipeline, weights
+    from dual_model_sim import threads as sim_threads
     from msgs_py import codecs
 
     say = progress or (lambda line: None)
@@ -238,6 +257,8 @@ def warm(*, phantom_scale: float = 1.0, progress: Callable[[str], None] | None =
             _play_demo(codecs.model_from_msg(codecs.model_to_msg(result.model)), frames_hz=2.0)
 
         part("cut", cuts)
+        if sim_threads.available_cores() > 1:  # one core: the twins are never run
+            part("parallel", lambda: _parallel_kernels(received))
         part("checks", lambda: (mesh_reduce.mesh_report(model.vertices, model.faces),
                                 weights.top_k(model.weights_indptr, model.weights_indices, model.weights_data)))
     report.compiled = list(log.compiled)

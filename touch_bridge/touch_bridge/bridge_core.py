@@ -122,7 +122,9 @@ class BridgeCore:
     rerun_every : int
         Log every n-th pose frame to Rerun (1 = all).
     skin_threads : int
-        Numba threads for skinning in the calling thread (0 = numba's default).
+        Threads of the default skinner (1: serial kernels; N: their parallel twins; 0:
+        auto, by the mesh's size and timing), and the cap of numba's threads for the
+        bridge's other kernels in the calling thread (0 = numba's default).
     """
 
     def __init__(self, *, emit_touch: Callable[[TouchEvent], None], emit_cut: Callable[[Stroke], None],
@@ -132,7 +134,8 @@ class BridgeCore:
             raise ValueError(f"bridge: rerun_every must be an integer >= 1, got {rerun_every!r}")
         if not (isinstance(skin_threads, int) and skin_threads >= 0):
             raise ValueError(f"bridge: skin_threads must be an integer >= 0, got {skin_threads!r}")
-        factory = make_skinner if skinner_factory is None else skinner_factory
+        factory = (skinner_factory if skinner_factory is not None
+                   else lambda model: make_skinner(model, threads=skin_threads))
         self.skin_threads = skin_threads
         # The deformed surface changes every frame, so a BVH would be rebuilt for each
         # touch-down: at the paper's size (120 k triangles) Embree's build plus one ray took

@@ -124,8 +124,9 @@ PARAMETERS: list[tuple[str, Any, ParameterDescriptor]] = [
     ("rerun_grpc_port", 0, _descriptor("gRPC port of the spawned/served viewer (0: default/free)", _INT,
                                        low=0, high=65535)),
     ("rerun_web_port", 0, _descriptor("HTTP port of the served web viewer (0: free)", _INT, low=0, high=65535)),
-    ("skin_threads", 1, _descriptor("Numba threads for skinning in the bridge (0: numba's default; 1 is "
-                                    "robust on a loaded machine)", _INT, low=0, high=256)),
+    ("skin_threads", 1, _descriptor("Threads for skinning in the bridge: 1 the serial kernels (robust on a "
+                                    "loaded machine), N their parallel twins (the same result), 0 auto "
+                                    "(by the mesh's size, then timed)", _INT, low=0, high=256)),
     ("raycast_backend", "auto", _descriptor("Ray casting on the deformed surface: auto | embree | numba",
                                             _STRING, constraints="one of auto, embree, numba")),
     ("frame_id", names.DEFAULT_FRAME_ID, _descriptor("Frame stamped on /touch and /cut", _STRING)),

@@ -79,6 +79,7 @@ class NumpySkinner:
         return vertices.astype(np.float32), vertex_normals(vertices, self.model.faces)
 
 
-def make_skinner(model, k: int = 8) -> SkinnerLike:
-    """The simulation's ``Skinner`` of ``model`` with ``k`` influences per vertex."""
-    return Skinner(model, k=k)
+def make_skinner(model, k: int = 8, *, threads: int = 1) -> SkinnerLike:
+    """The simulation's ``Skinner`` of ``model`` with ``k`` influences per vertex, on
+    ``threads`` threads (0: auto, by the mesh's size and timing)."""
+    return Skinner(model, k=k, threads=threads)

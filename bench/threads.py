@@ -1,0 +1,180 @@
+"""Two cores for big models (issue 16, item 4): the frame (step + skinning) on one thread
+and on the parallel kernels, in the same run.
+
+    .venv/bin/python bench/threads.py [--rounds 5] [--frames 15] [--quick] [--out FILE]
+
+For each model the serial and the parallel simulation and skinner are built once; then,
+``--rounds`` times, each runs ``--frames`` frames (step, then skinning with mesh normals)
+in turn, so both see the same machine.  Per model it prints the median frame wall time
+of each, the ratio per round (serial / parallel) and its median, the process CPU time
+per frame, the load average, and what ``threads=0`` (auto) picks for that model.  Both
+variants' states are compared after the run: they must be bitwise equal.
+
+Models: the MM-WHS CT 1002 heart (all labels, 20 000 particles, its whole 276 k-vertex
+surface: the issue's case) and HVSMR pat0 at 2 100 particles when ``../shared/data`` is
+there, and synthetic ellipsoids from 2 000 to 50 000 particles (what the auto threshold
+is chosen from).  Writes ``bench/results/threads.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "bench" / "results"
+sys.path.insert(0, str(ROOT / "bench"))
+for package in ("dual_model_builder", "dual_model_sim", "msgs_py"):
+    sys.path.insert(0, str(ROOT / package))
+
+#: the frame ratio the issue asks of two threads on the 20 000-particle CT heart
+TARGET_RATIO = 1.7
+
+
+def _parse() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--rounds", type=int, default=5, help="alternations of the two variants")
+    parser.add_argument("--frames", type=int, default=15, help="frames per variant and round")
+    parser.add_argument("--threads", type=int, default=2, help="threads of the parallel variant")
+    parser.add_argument("--quick", action="store_true", help="small synthetic models only")
+    parser.add_argument("--real-only", action="store_true", help="the real-volume models only")
+    parser.add_argument("--out", type=Path, default=RESULTS / "threads.json")
+    return parser.parse_args()
+
+
+class Variant:
+    """A simulation and a skinner of one model on ``threads`` threads, touched and deformed."""
+
+    def __init__(self, model, threads: int) -> None:
+        import numpy as np
+
+        from dual_model_sim.skinning import Skinner
+        from dual_model_sim.solver import Simulation
+
+        self.sim = Simulation(model, threads=threads)
+        self.skinner = Skinner(model, k=8, threads=threads)
+        self.threads = self.sim.threads
+        self.out = (np.empty((model.n_vertices, 3), np.float32), np.empty((model.n_vertices, 3), np.float32))
+        grab = model.particles[int(np.argmax(model.particles[:, 0]))]
+        self.sim.touch_begin("bench", grab)
+        self.sim.touch_move("bench", grab + np.array([5e-3, 2e-3, 0.0]))
+        for _ in range(3):
+            self.frame()
+
+    def frame(self) -> None:
+        self.sim.step()
+        self.skinner.skin(self.sim.positions, self.sim.orientations, out=self.out)
+
+    def run(self, frames: int) -> tuple[float, float]:
+        """Median wall seconds of a frame, and process CPU seconds per frame."""
+        walls = []
+        cpu = time.process_time()
+        for _ in range(frames):
+            start = time.perf_counter()
+            self.frame()
+            walls.append(time.perf_counter() - start)
+        return statistics.median(walls), (time.process_time() - cpu) / frames
+
+
+def measure(model, name: str, *, rounds: int, frames: int, threads: int) -> dict:
+    import numpy as np
+
+    from dual_model_sim import threads as sim_threads
+
+    serial, parallel = Variant(model, 1), Variant(model, threads)
+    walls: dict[int, list[float]] = {1: [], 2: []}
+    cpus: dict[int, list[float]] = {1: [], 2: []}
+    ratios, loads = [], []
+    for _ in range(rounds):
+        loads.append(os.getloadavg()[0])
+        for key, variant in ((1, serial), (2, parallel)):
+            wall, cpu = variant.run(frames)
+            walls[key].append(wall)
+            cpus[key].append(cpu)
+        ratios.append(walls[1][-1] / walls[2][-1])
+    same = (np.array_equal(serial.sim.positions, parallel.sim.positions)
+            and np.array_equal(serial.sim.orientations, parallel.sim.orientations)
+            and all(np.array_equal(a, b) for a, b in zip(serial.out, parallel.out)))
+    auto_sim = sim_threads.resolve(0, model.n_particles, sim_threads.AUTO_MIN_PARTICLES)
+    auto_skin = sim_threads.resolve(0, model.n_vertices, sim_threads.AUTO_MIN_VERTICES)
+    return {"model": name, "particles": model.n_particles, "vertices": model.n_vertices,
+            "threads": parallel.threads, "serial_frame_ms": 1e3 * statistics.median(walls[1]),
+            "parallel_frame_ms": 1e3 * statistics.median(walls[2]),
+            "serial_cpu_ms": 1e3 * statistics.median(cpus[1]),
+            "parallel_cpu_ms": 1e3 * statistics.median(cpus[2]),
+            "ratios": ratios, "ratio": statistics.median(ratios),
+            "load": [min(loads), max(loads)], "bitwise_equal": bool(same),
+            "auto_sim_threads": auto_sim, "auto_skin_threads": auto_skin}
+
+
+def models(quick: bool, real_only: bool = False):
+    """(name, model) pairs: the real ones when the data is there, then synthetic sizes."""
+    from sim import REAL_CASES, real_model, synthetic_model
+
+    if not quick:
+        for path, labels, particles, edge_factor, name in (REAL_CASES[2], REAL_CASES[0]):
+            model, _, note = real_model(path, labels, particles, edge_factor, name)
+            if model is None:
+                print(f"  {name}: skipped ({note})", file=sys.stderr)
+                continue
+            yield note, model
+    if real_only:
+        return
+    sizes = [(2_000, 60_000), (5_000, 120_000)] if quick else [
+        (2_000, 60_000), (5_000, 120_000), (10_000, 250_000), (20_000, 500_000), (50_000, 1_000_000)]
+    for particles, vertices in sizes:
+        yield "synthetic ellipsoid", synthetic_model(particles, vertices)
+
+
+def main() -> int:
+    args = _parse()
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".numba_cache"))
+    import numba
+
+    from dual_model_sim import threads as sim_threads
+
+    cores = sim_threads.available_cores()
+    if cores < 2 or numba.config.NUMBA_NUM_THREADS < 2:
+        print(f"threads bench: needs two cores, this process has {cores} "
+              f"(numba's pool: {numba.config.NUMBA_NUM_THREADS})", file=sys.stderr)
+        return 2
+    rows = []
+    for name, model in models(args.quick, args.real_only):
+        row = measure(model, name, rounds=args.rounds, frames=args.frames, threads=args.threads)
+        rows.append(row)
+        print(f"  {name}: {row['particles']} particles, ratio {row['ratio']:.2f}", file=sys.stderr)
+    lines = [f"| model | particles | vertices | 1 thread, ms | {args.threads} threads, ms "
+             "| ratio (median; per round) | CPU ms / frame, 1 / 2 | load | auto picks (step, skin) "
+             "| bitwise equal |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for row in rows:
+        per_round = ", ".join(f"{r:.2f}" for r in row["ratios"])
+        lines.append(
+            f"| {row['model']} | {row['particles']} | {row['vertices']} | {row['serial_frame_ms']:.2f} "
+            f"| {row['parallel_frame_ms']:.2f} | **{row['ratio']:.2f}** ({per_round}) "
+            f"| {row['serial_cpu_ms']:.2f} / {row['parallel_cpu_ms']:.2f} "
+            f"| {row['load'][0]:.1f}–{row['load'][1]:.1f} "
+            f"| {row['auto_sim_threads']}, {row['auto_skin_threads']} | {row['bitwise_equal']} |")
+    print(f"\nthreads bench: frame = step + skinning with mesh normals; {args.rounds} rounds x "
+          f"{args.frames} frames per variant; numba {numba.__version__} "
+          f"({numba.threading_layer()} layer), {cores} cores\n")
+    print("\n".join(lines))
+    result = {"bench": "threads", "rounds": args.rounds, "frames": args.frames,
+              "python": platform.python_version(), "numba": numba.__version__,
+              "threading_layer": numba.threading_layer(), "cores": cores,
+              "auto_min_particles": sim_threads.AUTO_MIN_PARTICLES,
+              "auto_min_vertices": sim_threads.AUTO_MIN_VERTICES,
+              "target_ratio": TARGET_RATIO, "rows": rows}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"\nwrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
