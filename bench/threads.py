@@ -1,14 +1,16 @@
 """Two cores for big models (issue 16, item 4): the frame (step + skinning) on one thread
 and on the parallel kernels, in the same run.
 
-    .venv/bin/python bench/threads.py [--rounds 5] [--frames 15] [--quick] [--out FILE]
+    .venv/bin/python bench/threads.py [--rounds 5] [--frames 15] [--busy N] [--quick] [--out FILE]
 
-For each model the serial and the parallel simulation and skinner are built once; then,
-``--rounds`` times, each runs ``--frames`` frames (step, then skinning with mesh normals)
-in turn, so both see the same machine.  Per model it prints the median frame wall time
-of each, the ratio per round (serial / parallel) and its median, the process CPU time
-per frame, the load average, and what ``threads=0`` (auto) picks for that model.  Both
-variants' states are compared after the run: they must be bitwise equal.
+For each model a simulation and a skinner are built on one thread, on two, and on auto
+(``threads=0``); then, ``--rounds`` times, each runs ``--frames`` frames (step, then
+skinning with mesh normals) in turn, so all see the same machine.  Per model it prints
+the median frame wall time of each, the ratio one / two threads per round and its
+median, the best round of each (the least disturbed), the process CPU time per frame,
+the load average, and what auto ran on.  The states are compared after the run: they
+must be bitwise equal.  ``--busy N`` keeps N other processes spinning meanwhile: a
+machine whose cores are not all free.
 
 Models: the MM-WHS CT 1002 heart (all labels, 20 000 particles, its whole 276 k-vertex
 surface: the issue's case) and HVSMR pat0 at 2 100 particles when ``../shared/data`` is
@@ -44,6 +46,7 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=2, help="threads of the parallel variant")
     parser.add_argument("--quick", action="store_true", help="small synthetic models only")
     parser.add_argument("--real-only", action="store_true", help="the real-volume models only")
+    parser.add_argument("--busy", type=int, default=0, help="other processes spinning during the run")
     parser.add_argument("--out", type=Path, default=RESULTS / "threads.json")
     return parser.parse_args()
 
@@ -85,32 +88,38 @@ class Variant:
 def measure(model, name: str, *, rounds: int, frames: int, threads: int) -> dict:
     import numpy as np
 
-    from dual_model_sim import threads as sim_threads
-
-    serial, parallel = Variant(model, 1), Variant(model, threads)
-    walls: dict[int, list[float]] = {1: [], 2: []}
-    cpus: dict[int, list[float]] = {1: [], 2: []}
+    variants = {"1": Variant(model, 1), "N": Variant(model, threads), "auto": Variant(model, 0)}
+    walls: dict[str, list[float]] = {key: [] for key in variants}
+    cpus: dict[str, list[float]] = {key: [] for key in variants}
     ratios, loads = [], []
     for _ in range(rounds):
         loads.append(os.getloadavg()[0])
-        for key, variant in ((1, serial), (2, parallel)):
+        for key, variant in variants.items():
             wall, cpu = variant.run(frames)
             walls[key].append(wall)
             cpus[key].append(cpu)
-        ratios.append(walls[1][-1] / walls[2][-1])
-    same = (np.array_equal(serial.sim.positions, parallel.sim.positions)
-            and np.array_equal(serial.sim.orientations, parallel.sim.orientations)
-            and all(np.array_equal(a, b) for a, b in zip(serial.out, parallel.out)))
-    auto_sim = sim_threads.resolve(0, model.n_particles, sim_threads.AUTO_MIN_PARTICLES)
-    auto_skin = sim_threads.resolve(0, model.n_vertices, sim_threads.AUTO_MIN_VERTICES)
+        ratios.append(walls["1"][-1] / walls["N"][-1])
+    one, auto = variants["1"], variants["auto"]
+    same = all(np.array_equal(one.sim.positions, v.sim.positions)
+               and np.array_equal(one.sim.orientations, v.sim.orientations)
+               and all(np.array_equal(a, b) for a, b in zip(one.out, v.out)) for v in variants.values())
+    chooser = auto.sim.adaptive
     return {"model": name, "particles": model.n_particles, "vertices": model.n_vertices,
-            "threads": parallel.threads, "serial_frame_ms": 1e3 * statistics.median(walls[1]),
-            "parallel_frame_ms": 1e3 * statistics.median(walls[2]),
-            "serial_cpu_ms": 1e3 * statistics.median(cpus[1]),
-            "parallel_cpu_ms": 1e3 * statistics.median(cpus[2]),
+            "threads": variants["N"].threads,
+            **{f"{key}_frame_ms": 1e3 * statistics.median(walls[key]) for key in variants},
+            **{f"{key}_best_ms": 1e3 * min(walls[key]) for key in variants},
+            **{f"{key}_cpu_ms": 1e3 * statistics.median(cpus[key]) for key in variants},
             "ratios": ratios, "ratio": statistics.median(ratios),
+            "best_ratio": min(walls["1"]) / min(walls["N"]),
             "load": [min(loads), max(loads)], "bitwise_equal": bool(same),
-            "auto_sim_threads": auto_sim, "auto_skin_threads": auto_skin}
+            "auto_step_threads": "1 (small model)" if chooser is None else chooser.chosen,
+            "auto_skin_threads": ("1 (small mesh)" if auto.skinner.adaptive is None
+                                  else auto.skinner.adaptive.chosen)}
+
+
+def _spin() -> None:
+    while True:
+        pass
 
 
 def models(quick: bool, real_only: bool = False):
@@ -144,27 +153,39 @@ def main() -> int:
         print(f"threads bench: needs two cores, this process has {cores} "
               f"(numba's pool: {numba.config.NUMBA_NUM_THREADS})", file=sys.stderr)
         return 2
+    import multiprocessing
+
+    spinners = [multiprocessing.Process(target=_spin, daemon=True) for _ in range(args.busy)]
+    for spinner in spinners:
+        spinner.start()
     rows = []
-    for name, model in models(args.quick, args.real_only):
-        row = measure(model, name, rounds=args.rounds, frames=args.frames, threads=args.threads)
-        rows.append(row)
-        print(f"  {name}: {row['particles']} particles, ratio {row['ratio']:.2f}", file=sys.stderr)
-    lines = [f"| model | particles | vertices | 1 thread, ms | {args.threads} threads, ms "
-             "| ratio (median; per round) | CPU ms / frame, 1 / 2 | load | auto picks (step, skin) "
-             "| bitwise equal |", "|---|---|---|---|---|---|---|---|---|---|"]
+    try:
+        for name, model in models(args.quick, args.real_only):
+            row = measure(model, name, rounds=args.rounds, frames=args.frames, threads=args.threads)
+            rows.append(row)
+            print(f"  {name}: {row['particles']} particles, ratio {row['ratio']:.2f}", file=sys.stderr)
+    finally:
+        for spinner in spinners:
+            spinner.terminate()
+    n = args.threads
+    lines = [f"| model | particles | vertices | 1 thread, ms | {n} threads, ms | auto, ms "
+             f"| ratio 1 / {n} (median; per round) | best rounds 1 / {n} | CPU ms per frame, 1 / {n} / auto "
+             "| load | auto ran (step, skin) | bitwise equal |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         per_round = ", ".join(f"{r:.2f}" for r in row["ratios"])
         lines.append(
-            f"| {row['model']} | {row['particles']} | {row['vertices']} | {row['serial_frame_ms']:.2f} "
-            f"| {row['parallel_frame_ms']:.2f} | **{row['ratio']:.2f}** ({per_round}) "
-            f"| {row['serial_cpu_ms']:.2f} / {row['parallel_cpu_ms']:.2f} "
+            f"| {row['model']} | {row['particles']} | {row['vertices']} | {row['1_frame_ms']:.2f} "
+            f"| {row['N_frame_ms']:.2f} | {row['auto_frame_ms']:.2f} | **{row['ratio']:.2f}** ({per_round}) "
+            f"| {row['1_best_ms']:.2f} / {row['N_best_ms']:.2f} = {row['best_ratio']:.2f} "
+            f"| {row['1_cpu_ms']:.2f} / {row['N_cpu_ms']:.2f} / {row['auto_cpu_ms']:.2f} "
             f"| {row['load'][0]:.1f}–{row['load'][1]:.1f} "
-            f"| {row['auto_sim_threads']}, {row['auto_skin_threads']} | {row['bitwise_equal']} |")
+            f"| {row['auto_step_threads']}, {row['auto_skin_threads']} | {row['bitwise_equal']} |")
     print(f"\nthreads bench: frame = step + skinning with mesh normals; {args.rounds} rounds x "
-          f"{args.frames} frames per variant; numba {numba.__version__} "
-          f"({numba.threading_layer()} layer), {cores} cores\n")
+          f"{args.frames} frames per variant; {args.busy} other process(es) spinning; numba "
+          f"{numba.__version__} ({numba.threading_layer()} layer), {cores} cores\n")
     print("\n".join(lines))
-    result = {"bench": "threads", "rounds": args.rounds, "frames": args.frames,
+    result = {"bench": "threads", "rounds": args.rounds, "frames": args.frames, "busy": args.busy,
               "python": platform.python_version(), "numba": numba.__version__,
               "threading_layer": numba.threading_layer(), "cores": cores,
               "auto_min_particles": sim_threads.AUTO_MIN_PARTICLES,
