@@ -937,17 +937,16 @@ def _mesh_normals(vertices: np.ndarray, faces: np.ndarray, open_vertices: np.nda
 
 # --------------------------------------------------------------------------- parallel twins
 
-#: Kernels with loops that may run in parallel (``prange``), and the kernels that call them.
+#: The kernels with twins: those with ``prange`` loops and ``_integrate``, which calls them
+#: (its own array copies run in parallel too) and ``_touch_terms`` (its zeroing).
 _PARALLEL = ("_predict", "_first_iterate", "_member_terms", "_match_groups", "_gather_goals",
              "_project_particles", "_update_velocities", "_bone_transforms",
              "_skin_vertices_split", "_skin_vertices_normals", "_mesh_normals", "_integrate",
              "_touch_terms")
-_CALLERS = ()
 
 
 def _parallel_twins() -> SimpleNamespace:
-    """The kernels of :data:`_PARALLEL` compiled with ``parallel=True``, and their callers
-    calling those.
+    """The kernels of :data:`_PARALLEL` compiled with ``parallel=True``, calling each other.
 
     Each twin is the same code with its own globals and its own name (``*_parallel``: its
     own entry in numba's cache).  No iteration of a parallel loop writes what another
@@ -958,13 +957,13 @@ def _parallel_twins() -> SimpleNamespace:
     namespace = dict(globals())
     namespace["_TWIN"] = True
     twins = {}
-    for name in _PARALLEL + _CALLERS:
+    for name in _PARALLEL:
         kernel = globals()[name]
         f = kernel.py_func
         copy = types.FunctionType(f.__code__, namespace, f.__name__, f.__defaults__, f.__closure__)
         copy.__qualname__ = f"{f.__qualname__}_parallel"
         copy.__doc__ = f.__doc__
-        options = dict(kernel.targetoptions, parallel=name in _PARALLEL)
+        options = dict(kernel.targetoptions, parallel=True)
         options.pop("nopython", None)  # implied by njit
         twins[name] = njit(cache=True, **options)(copy)
     namespace.update(twins)
