@@ -193,6 +193,7 @@ class Probe:
         self.executor.add_node(self.node)
         self.frames: list[float] = []
         self.step_ms: list[float] = []
+        self.solver_cpu_ms: list[float] = []
         self.since = 0.0
         self.node.create_subscription(PointCloud2, names.PARTICLE_POSES, self._on_poses, qos.POSES_SUBSCRIBER)
         self.node.create_subscription(DiagnosticArray, names.DIAGNOSTICS, self._on_diagnostics, qos.DIAGNOSTICS)
@@ -209,6 +210,8 @@ class Probe:
             values = diagnostics.values_of(status)
             if "step_ms_mean" in values:
                 self.step_ms.append(float(values["step_ms_mean"]))
+            if "solver_cpu_ms_mean" in values:
+                self.solver_cpu_ms.append(float(values["solver_cpu_ms_mean"]))
 
     def reset(self, since: float) -> None:
         """Forget what came so far; count only frames stamped at or after ``since`` (epoch s)."""
@@ -294,6 +297,7 @@ def hold(probe: Probe, up: subprocess.Popen, seconds: float) -> dict[str, Any]:
                if "dual_model_sim.sim_node" in " ".join(p.cmdline()))
     probe.spin_until(lambda: len(probe.frames) > 120, 30.0)
     probe.step_ms.clear()
+    probe.solver_cpu_ms.clear()
     before_cpu, before_frames = sim.cpu_times(), len(probe.frames)
     start = time.perf_counter()
     probe.spin_until(lambda: time.perf_counter() - start >= seconds, seconds + 5.0)
@@ -301,7 +305,9 @@ def hold(probe: Probe, up: subprocess.Popen, seconds: float) -> dict[str, Any]:
     after_cpu = sim.cpu_times()
     used = (after_cpu.user + after_cpu.system) - (before_cpu.user + before_cpu.system)
     return {"window_s": wall, "sim_cpu_share": used / wall, "frames_hz": (len(probe.frames) - before_frames) / wall,
-            "step_ms_mean": probe.step_ms[-1] if probe.step_ms else None, "threads": sim.num_threads()}
+            "step_ms_mean": probe.step_ms[-1] if probe.step_ms else None,
+            "solver_cpu_ms_mean": probe.solver_cpu_ms[-1] if probe.solver_cpu_ms else None,
+            "threads": sim.num_threads()}
 
 
 def step_loop(model_path: Path, steps: int = 600) -> float:
@@ -464,13 +470,19 @@ def case_sim_cpu(probe: Probe, env: dict[str, str], tmp: Path, repeat: int, wind
     share = summary([s["sim_cpu_share"] for s in samples])
     hz = summary([s["frames_hz"] for s in samples])
     node_step = [s["step_ms_mean"] for s in samples if s["step_ms_mean"] is not None]
+    node_solver = summary([s["solver_cpu_ms_mean"] for s in samples if s["solver_cpu_ms_mean"] is not None])
     ratio = share["median"] / (hz["median"] * step_s)
+    # the node's own steps, 16.7 ms apart, cost more CPU than back-to-back ones (a cold core):
+    # the overhead of everything else is the share over what those steps took
+    in_node = (share["median"] / (hz["median"] * node_solver["median"] * 1e-3)
+               if node_solver else float("nan"))
     return row("sim at 60 Hz, 2 100 particles (phantom): CPU share of a core", samples, loads.samples,
                sim_cpu_share=share, node_step_ms_wall=summary(node_step), loop_step_ms_cpu=step_s * 1e3,
-               cpu_over_step=ratio, hz=hz,
+               node_solver_cpu_ms=node_solver, cpu_over_step=ratio, cpu_over_node_step=in_node, hz=hz,
                notes=f"CPU {fmt(share)} of a core at {hz['median']:.1f} Hz; its step {step_s * 1e3:.2f} ms CPU "
-                     f"(loop here; the node's own step_ms_mean, wall: {fmt(summary(node_step))}) = "
-                     f"{hz['median'] * step_s:.3f} of a core; CPU / step {ratio:.2f}")
+                     f"back to back (loop here) = {hz['median'] * step_s:.3f} of a core: CPU / step {ratio:.2f}; "
+                     f"the node's own steps {fmt(node_solver)} ms CPU each: CPU / those {in_node:.2f} "
+                     f"(frame wall {fmt(summary(node_step))} ms)")
 
 
 def case_errors(env: dict[str, str], repeat: int) -> list[dict[str, Any]]:

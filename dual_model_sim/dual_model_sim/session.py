@@ -373,6 +373,9 @@ class SimSession:
         #: model; the results are bitwise the same on any count.
         self.threads = 1
         self._step_seconds: deque[float] = deque(maxlen=600)
+        #: CPU seconds of the solver's own steps (this thread's; its pool's threads too
+        #: ran meanwhile when the step ran on several).
+        self._solver_cpu: deque[float] = deque(maxlen=600)
         self._frame_times: deque[float] = deque(maxlen=2000)
         self._frames = 0
 
@@ -655,7 +658,9 @@ class SimSession:
         for event in events:
             self._apply(sim, event)
         self._write_pins()
+        cpu = time.thread_time()
         self._sim.step()
+        self._solver_cpu.append(time.thread_time() - cpu)
         self._step_index += 1
         return Frame(self._version, self._sim.positions, self._sim.orientations, self._step_index - 1,
                      tuple(self._applied))
@@ -729,6 +734,7 @@ class SimSession:
         self._applied.append(["model", model.version, params_json(built_with), self.threads])
         sim = AppliedLog(sim, self._applied)
         self._step_seconds.clear()
+        self._solver_cpu.clear()
         self._touch_points = {}
         self._sim_pins = set()
         kept, dropped = [], []
@@ -850,7 +856,7 @@ class SimSession:
 
     def stats(self) -> dict[str, Any]:
         """Counters for diagnostics and tests."""
-        steps = list(self._step_seconds)
+        steps, solver = list(self._step_seconds), list(self._solver_cpu)
         with self._lock:
             queue_depth, high_water = len(self._queue), self._queue_high_water
             waiting = len(self._early)
@@ -862,6 +868,8 @@ class SimSession:
             "achieved_rate_hz": self.achieved_rate_hz(),
             "step_ms_mean": 1e3 * sum(steps) / len(steps) if steps else 0.0,
             "step_ms_max": 1e3 * max(steps) if steps else 0.0,
+            "solver_cpu_ms_mean": 1e3 * sum(solver) / len(solver) if solver else 0.0,
+            "solver_threads": getattr(self._sim, "threads", 1) if self._sim is not None else 0,
             "frames": self._frames,
             "touches": touches,
             "pins": pins,
