@@ -106,6 +106,13 @@ def _kernel_modules() -> list[Any]:
     return modules
 
 
+def _twins_run() -> bool:
+    """Whether this machine runs the kernels' parallel twins (it has two cores)."""
+    from dual_model_sim import threads
+
+    return threads.available_cores() > 1
+
+
 def unreached_kernels() -> list[str]:
     """Kernels of this process with no compiled or loaded version: not called yet.
 
@@ -116,7 +123,7 @@ def unreached_kernels() -> list[str]:
         for name, value in vars(module).items():
             if isinstance(value, Dispatcher) and value.py_func.__module__ == module.__name__:
                 dispatchers[f"{module.__name__}.{name}"] = value
-            elif isinstance(value, SimpleNamespace):  # kernels.parallel: the parallel twins
+            elif isinstance(value, SimpleNamespace) and _twins_run():  # kernels.parallel
                 for twin, kernel in vars(value).items():
                     if isinstance(kernel, Dispatcher):
                         dispatchers[f"{module.__name__}.{name}.{twin}"] = kernel
@@ -228,7 +235,6 @@ def warm(*, phantom_scale: float = 1.0, progress: Callable[[str], None] | None =
     WarmReport
     """
     from dual_model_builder import cut, mesh_reduce, phantom, pipeline, weights
-    from dual_model_sim import threads as sim_threads
     from msgs_py import codecs
 
     say = progress or (lambda line: None)
@@ -257,7 +263,7 @@ def warm(*, phantom_scale: float = 1.0, progress: Callable[[str], None] | None =
             _play_demo(codecs.model_from_msg(codecs.model_to_msg(result.model)), frames_hz=2.0)
 
         part("cut", cuts)
-        if sim_threads.available_cores() > 1:  # one core: the twins are never run
+        if _twins_run():  # one core: the twins are never run
             part("parallel", lambda: _parallel_kernels(received))
         part("checks", lambda: (mesh_reduce.mesh_report(model.vertices, model.faces),
                                 weights.top_k(model.weights_indptr, model.weights_indices, model.weights_data)))
