@@ -46,6 +46,7 @@ from msgs_py.node_params import parameter_descriptor
 from msgs_py.process import spin_node
 from msgs_py.values import Stroke, TouchEvent
 
+from . import raycast
 from .bridge_core import BridgeCore
 from .rerun_view import RerunView
 from .script import load_script
@@ -278,6 +279,8 @@ class BridgeNode(Node):
         except ValueError as error:
             self._bad.report("dual_model", str(error))
             return
+        if current is None:  # out of the start's way, before the first cut needs it
+            threading.Thread(target=raycast.preload, name="bridge-preload", daemon=True).start()
         self.core.set_model(model)
         self.get_logger().info(f"model version {model.version}: {model.n_particles} particles, "
                                f"{model.n_vertices} vertices")

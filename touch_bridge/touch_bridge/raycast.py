@@ -8,17 +8,30 @@ serves where Embree is missing and as the cross-check in the tests.
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass
 
 import numpy as np
 from numba import njit, prange
 
-try:  # Embree is optional: without it the numba kernel does the work
+# Embree is optional: without it the numba kernel does the work.  Looked up, not imported:
+# trimesh pulls in scipy.spatial and networkx, 0.66 s of the bridge's 1.2 s of imports, which
+# a bridge pays only once it casts its first ray with Embree (the first cut).
+HAVE_EMBREE = all(importlib.util.find_spec(name) is not None for name in ("embreex", "trimesh"))
+
+
+def preload() -> None:
+    """Import what the Embree backend needs (the bridge calls it in a thread once its
+    first model is in, so that its first cut does not wait for the import)."""
+    if HAVE_EMBREE:
+        import trimesh.ray.ray_pyembree  # noqa: F401
+
+
+def _embree_intersector(vertices: np.ndarray, faces: np.ndarray):
     import trimesh
-    from trimesh.ray.ray_pyembree import RayMeshIntersector as _EmbreeIntersector
-    HAVE_EMBREE = True
-except ImportError:  # pragma: no cover - depends on the installation
-    HAVE_EMBREE = False
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    return RayMeshIntersector(trimesh.Trimesh(vertices, faces, process=False, validate=False))
 
 
 @dataclass(frozen=True)
@@ -86,8 +99,7 @@ class MeshRaycaster:
         self.backend = "embree" if backend == "auto" and HAVE_EMBREE else ("numba" if backend == "auto" else backend)
         self._embree = None
         if self.backend == "embree":
-            mesh = trimesh.Trimesh(self.vertices, self.faces, process=False, validate=False)
-            self._embree = _EmbreeIntersector(mesh)
+            self._embree = _embree_intersector(self.vertices, self.faces)
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> RayHits:
         """First hits of rays ``origins + t * directions``, t > 0 (see :class:`RayHits`)."""
