@@ -254,3 +254,27 @@ def test_min_component_voxels_records_the_threshold_the_pieces_were_dropped_by(t
     assert pipeline.build_dual_model(kept, particles=30).build_params["min_component_voxels"] == 0
     phantom_model = pipeline.build_dual_model(phantom.make_phantom(scale=0.2), particles=100)
     assert phantom_model.build_params["min_component_voxels"] is None
+
+
+def test_surface_made_beside_the_graph_reports_in_order_and_raises_its_errors(monkeypatch):
+    """Maps g and h run in a second thread: the stages are still reported in order, the
+    overlap is not counted twice, and a failure there reaches the caller (no thread left)."""
+    volume_ = phantom.make_phantom(scale=0.5)
+    seen = []
+    model = pipeline.build_dual_model(volume_, particles=300,
+                                      progress=lambda stage, fraction, message: seen.append(stage))
+    assert seen == list(pipeline.STAGES)
+    report = model.build_report
+    overlapped = sum(report["stages"][s] for s in ("graph", "marching_cubes", "mesh_reduction"))
+    assert report["graph_and_surface_wall_seconds"] <= overlapped + 1e-3
+    assert report["total_seconds"] <= sum(report["stages"].values()) + 1e-9
+
+    def broken(mask, spacing):
+        raise RuntimeError("marching cubes failed here")
+
+    monkeypatch.setattr(surface, "extract_surface", broken)
+    import threading
+
+    with pytest.raises(RuntimeError, match="marching cubes failed here"):
+        pipeline.build_dual_model(volume_, particles=300)
+    assert not [t for t in threading.enumerate() if t.name.startswith("build-surface")]

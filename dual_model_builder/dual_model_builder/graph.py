@@ -90,7 +90,7 @@ class GraphReduction:
 # Tie keys: a bijective 64-bit mix, so distinct pairs always get distinct keys.
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _splitmix64(x: np.uint64) -> np.uint64:
     x = x + np.uint64(0x9E3779B97F4A7C15)
     x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
@@ -98,7 +98,7 @@ def _splitmix64(x: np.uint64) -> np.uint64:
     return x ^ (x >> np.uint64(31))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _pair_key(salt: np.uint64, lo: np.int64, hi: np.int64) -> np.uint64:
     return _splitmix64(salt ^ ((np.uint64(lo) << np.uint64(32)) | np.uint64(hi)))
 
@@ -111,12 +111,12 @@ def _salt(seed: int) -> np.uint64:
     return np.uint64(x ^ (x >> 31))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _less(d_a: float, k_a: np.uint64, d_b: float, k_b: np.uint64) -> bool:
     return d_a < d_b or (d_a == d_b and k_a < k_b)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _dist2(isum: np.ndarray, count: np.ndarray, spacing: np.ndarray, a: np.int64,
            b: np.int64) -> float:
     # Squared distance of the two means.  Per axis the difference of means is the
@@ -137,7 +137,7 @@ def _dist2(isum: np.ndarray, count: np.ndarray, spacing: np.ndarray, a: np.int64
 # Initial graph.
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _neighbour_edges(keys: np.ndarray, strides: np.ndarray, ext: np.ndarray,
                      ijk: np.ndarray) -> np.ndarray:
     """6-neighbour pairs of sorted linear keys, by one two-pointer sweep per axis."""
@@ -224,7 +224,7 @@ def voxel_edges(voxels: np.ndarray) -> np.ndarray:
     return pairs
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _find(parent: np.ndarray, x: np.int64) -> np.int64:
     while parent[x] != x:
         parent[x] = parent[parent[x]]  # path halving
@@ -232,7 +232,7 @@ def _find(parent: np.ndarray, x: np.int64) -> np.int64:
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _count_components(n: int, edges: np.ndarray) -> int:
     parent = np.arange(n, dtype=np.int64)
     comps = n
@@ -275,12 +275,12 @@ def count_components(voxels: np.ndarray) -> int:
 # Exact greedy reference: binary heap with lazy deletion.
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _heap_less(hd, hk, i, j) -> bool:
     return hd[i] < hd[j] or (hd[i] == hd[j] and hk[i] < hk[j])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _heap_swap(hd, hk, ha, hb, hsa, hsb, i, j) -> None:
     hd[i], hd[j] = hd[j], hd[i]
     hk[i], hk[j] = hk[j], hk[i]
@@ -290,7 +290,7 @@ def _heap_swap(hd, hk, ha, hb, hsa, hsb, i, j) -> None:
     hsb[i], hsb[j] = hsb[j], hsb[i]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _greedy_kernel(ijk: np.ndarray, spacing: np.ndarray, edges: np.ndarray, target: int,
                    salt: np.uint64) -> tuple[np.ndarray, int]:
     n = ijk.shape[0]
@@ -446,7 +446,7 @@ def _greedy_kernel(ijk: np.ndarray, spacing: np.ndarray, edges: np.ndarray, targ
     return root, pops
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _grow(arr: np.ndarray, cap: int) -> np.ndarray:
     out = np.empty(cap, dtype=arr.dtype)
     out[: arr.shape[0]] = arr
@@ -457,7 +457,7 @@ def _grow(arr: np.ndarray, cap: int) -> np.ndarray:
 # Fast reducer: rounds of mutual-nearest-neighbour matching.
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, nogil=True, inline="always")
 def _pair_less(s: np.ndarray, d: np.ndarray, k: np.ndarray, a: np.int64, b: np.int64) -> bool:
     """Order of a round's pairs: merged size, then squared length, then tie key."""
     if s[a] != s[b]:
@@ -465,7 +465,7 @@ def _pair_less(s: np.ndarray, d: np.ndarray, k: np.ndarray, a: np.int64, b: np.i
     return _less(d[a], k[a], d[b], k[b])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _smallest(s: np.ndarray, d: np.ndarray, k: np.ndarray, n: int, take: int) -> np.ndarray:
     """Indices of the ``take`` smallest of ``n`` (s, d, k) triples, in no order (keys unique).
 
@@ -513,7 +513,7 @@ def _smallest(s: np.ndarray, d: np.ndarray, k: np.ndarray, n: int, take: int) ->
     return idx[:take]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _matching_kernel(ijk: np.ndarray, spacing: np.ndarray, edges: np.ndarray, target: int,
                      salt: np.uint64, fraction: float):
     n = ijk.shape[0]

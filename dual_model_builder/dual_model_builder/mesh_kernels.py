@@ -23,7 +23,7 @@ _MIN_NORMAL_COS = 0.2
 _MIN_AREA2_REL = 1e-6
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _half_edge_mean(pos, tri):
     total = 0.0
     for f in range(tri.shape[0]):
@@ -32,7 +32,7 @@ def _half_edge_mean(pos, tri):
     return total / max(1, 3 * tri.shape[0])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _vertex_corners(tri, n):
     """Corner lists per vertex: corners ``3f+k`` of vertex ``v`` as CSR."""
     nf = tri.shape[0]
@@ -52,7 +52,7 @@ def _vertex_corners(tri, n):
     return start, corners
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _check_closed_oriented(tri, n):
     """0 if every directed edge (u, v) occurs once and its reverse (v, u) once."""
     start, corners = _vertex_corners(tri, n)
@@ -84,7 +84,7 @@ def _check_closed_oriented(tri, n):
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _count_fans(tri, n):
     """Total number of face fans over all vertices (one per vertex on a manifold)."""
     start, corners = _vertex_corners(tri, n)
@@ -109,7 +109,7 @@ def _count_fans(tri, n):
     return fans
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _count_components(tri, n):
     parent = np.arange(n)
     for f in range(tri.shape[0]):
@@ -135,7 +135,7 @@ def _count_components(tri, n):
     return count
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _splitmix(z):
     z = z + np.uint64(0x9E3779B97F4A7C15)
     z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
@@ -143,7 +143,7 @@ def _splitmix(z):
     return z ^ (z >> np.uint64(31))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _edge_key(length, threshold, a, b, seed):
     """Heap key of a short edge: 28 bits of length (threshold / 2**28 steps; only
     lengths below the threshold are queued), then the 36-bit tie-breaker.
@@ -163,7 +163,7 @@ def _edge_key(length, threshold, a, b, seed):
     return (q << np.uint64(36)) | tie
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sift_down(hk, hi, i, size):
     # moves a hole instead of swapping: half the writes
     key = hk[i]
@@ -183,7 +183,7 @@ def _sift_down(hk, hi, i, size):
     hi[i] = item
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sift_up(hk, hi, i):
     key = hk[i]
     item = hi[i]
@@ -198,7 +198,7 @@ def _sift_up(hk, hi, i):
     hi[i] = item
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _dist(pos, a, b):
     dx = pos[a, 0] - pos[b, 0]
     dy = pos[a, 1] - pos[b, 1]
@@ -206,7 +206,7 @@ def _dist(pos, a, b):
     return np.sqrt(dx * dx + dy * dy + dz * dz)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _normal_ok(pos, p0, p1, p2, moved, mx, my, mz, min_cos, min_area2, rx, ry, rz):
     """Whether moving corner ``moved`` (0..2) of triangle (p0, p1, p2) to m keeps it sane:
     not degenerate, turned by less than ``acos(min_cos)``, and facing the same side
@@ -255,7 +255,7 @@ def _normal_ok(pos, p0, p1, p2, moved, mx, my, mz, min_cos, min_area2, rx, ry, r
     return d > 0.0 and d * d >= min_cos * min_cos * l0 * l1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _corner_lists(tri, n):
     """Per-vertex singly linked corner lists (corner c = 3f + k).
 
@@ -271,7 +271,7 @@ def _corner_lists(tri, n):
     return head, nxt
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _collapse_check(a, b, mx, my, mz, pos, tri, face_alive, head, nxt, mark, tag,
                     min_cos, min_area2, ref):
     """Whether merging b into a at (mx, my, mz) keeps the mesh a sane closed manifold.
@@ -365,7 +365,7 @@ def _collapse_check(a, b, mx, my, mz, pos, tri, face_alive, head, nxt, mark, tag
     return ok
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _collapse_commit(a, b, mx, my, mz, pos, tri, face_alive, head, nxt, alive, parent, ref):
     """Merge b into a at (mx, my, mz): the two faces of edge (a, b) die."""
     pos[a, 0] = mx
@@ -393,7 +393,7 @@ def _collapse_commit(a, b, mx, my, mz, pos, tri, face_alive, head, nxt, alive, p
     parent[b] = a
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _compact(pos, tri, face_alive, alive, parent):
     """Reduced arrays: survivors numbered in order of their initial index."""
     n = pos.shape[0]
@@ -433,7 +433,7 @@ def _compact(pos, tri, face_alive, alive, parent):
     return new_pos, new_faces, vmap
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _collapse_shortest(pos_in, tri_in, threshold, seed, min_cos, min_area2_rel):
     n = pos_in.shape[0]
     nf = tri_in.shape[0]
@@ -564,7 +564,7 @@ def _collapse_shortest(pos_in, tri_in, threshold, seed, min_cos, min_area2_rel):
     return new_pos, new_faces, vmap, stats
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _face_cross(pos, i0, i1, i2):
     """(p1 - p0) x (p2 - p0) of a triangle: twice its area along its normal."""
     ux = pos[i1, 0] - pos[i0, 0]
@@ -576,7 +576,7 @@ def _face_cross(pos, i0, i1, i2):
     return uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _vertex_normals(pos, tri):
     """Area-weighted vertex normals (sums of face cross products), (V, 3)."""
     ref = np.zeros((pos.shape[0], 3), dtype=np.float64)
@@ -592,7 +592,7 @@ def _vertex_normals(pos, tri):
     return ref
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _plane_quadrics(pos, tri):
     """Garland-Heckbert quadric of each vertex: the sum over its faces of the
     plane quadric (a, b, c, d), stored as the 10 upper-triangle entries."""
@@ -622,19 +622,19 @@ def _plane_quadrics(pos, tri):
     return q
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _q_det(m, a11, a12, a13, a21, a22, a23, a31, a32, a33):
     return (m[a11] * m[a22] * m[a33] + m[a13] * m[a21] * m[a32] + m[a12] * m[a23] * m[a31]
             - m[a13] * m[a22] * m[a31] - m[a11] * m[a23] * m[a32] - m[a12] * m[a21] * m[a33])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _q_error(m, x, y, z):
     return (m[0] * x * x + 2 * m[1] * x * y + 2 * m[2] * x * z + 2 * m[3] * x + m[4] * y * y
             + 2 * m[5] * y * z + 2 * m[6] * y + m[7] * z * z + 2 * m[8] * z + m[9])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _q_optimum(m, pos, a, b):
     """fast-simplification's collapse position for quadric ``m`` of edge (a, b):
     the minimiser when the 3x3 part is invertible, else the best of a, b and the
@@ -659,7 +659,7 @@ def _q_optimum(m, pos, a, b):
     return pos[a, 0], pos[a, 1], pos[a, 2]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _replay_checked(pos_in, tri_in, collapses, min_cos, min_area2, ref_in):
     """Replay a quadric collapse sequence, skipping collapses that break the mesh.
 
@@ -707,7 +707,7 @@ def _replay_checked(pos_in, tri_in, collapses, min_cos, min_area2, ref_in):
     return new_pos, new_faces, vmap, skipped
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _inverse_map(vertex_map, n):
     """Counting sort: CSR rows of the initial vertices of each reduced vertex."""
     indptr = np.zeros(n + 1, dtype=np.int64)
@@ -724,7 +724,7 @@ def _inverse_map(vertex_map, n):
     return indptr, indices
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _compact_heap(hk, hi, pool, scratch, size, stamp, alive):
     """Drop stale entries, renumber the pool slots 0..k-1, re-heapify; returns k."""
     k = 0

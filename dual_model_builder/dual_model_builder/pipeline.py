@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -121,26 +122,35 @@ def build_dual_model(volume: Volume, *, particles: int = 2100, edge_factor: floa
     voxel_label = None if volume.label_map is None else volume.label_map[voxels[:, 0], voxels[:, 1], voxels[:, 2]]
     # One structure (a single label chosen) needs no label-aware clustering: the same model, faster.
     several = voxel_label is not None and bool(np.any(voxel_label != voxel_label[0]))
-    with clock("graph", 0.25):
-        reduction = graph.reduce_graph(voxels, spacing, particles, method=graph_method, seed=seed,
-                                       labels=voxel_label if several else None)
-        if several:  # the edges between structures too (reduce_graph kept only those within)
-            reduction = particles_and_edges(voxels, reduction.voxel_particle, spacing, method=graph_method,
-                                            rounds=reduction.rounds)
-        clock.message = f"{n_voxels} voxels -> {reduction.particles.shape[0]} particles"
-    with clock("marching_cubes", 0.45):
-        mesh0 = surface.extract_surface(mask, spacing)
-        vertex_voxel = _voxel_rows(voxels, mesh0.vertex_voxel_ijk, mask.shape)
-        clock.message = f"{mesh0.vertices.shape[0]} vertices, {mesh0.faces.shape[0]} triangles"
-    with clock("mesh_reduction", 0.8):
-        reduced = mesh_reduce.reduce_mesh(mesh0.vertices, mesh0.faces, method=reducer,
-                                          edge_factor=edge_factor, seed=seed)
-        clock.message = f"{reduced.vertices.shape[0]} vertices, {reduced.faces.shape[0]} triangles"
+    # Maps g and h do not depend on map f: the surface is made in a second thread while the
+    # graph is reduced (their kernels release the interpreter lock), and its stages are
+    # reported after the graph's, in the usual order.  Measured on MM-WHS 1002 label 205:
+    # 1.00-1.10 s one after the other, 0.62-0.79 s side by side on two cores.
+    surface_clock = _StageClock({}, lambda stage, fraction, message: None)
+    wall_start = time.perf_counter()
+    with ThreadPoolExecutor(1, thread_name_prefix="build-surface") as pool:
+        made = pool.submit(_surface_stages, surface_clock, mask, spacing, voxels, reducer, edge_factor, seed)
+        with clock("graph", 0.25):
+            reduction = graph.reduce_graph(voxels, spacing, particles, method=graph_method, seed=seed,
+                                           labels=voxel_label if several else None)
+            if several:  # the edges between structures too (reduce_graph kept only those within)
+                reduction = particles_and_edges(voxels, reduction.voxel_particle, spacing,
+                                                method=graph_method, rounds=reduction.rounds)
+            clock.message = f"{n_voxels} voxels -> {reduction.particles.shape[0]} particles"
+        mesh0, vertex_voxel, reduced, messages = made.result()
+    for stage, fraction in (("marching_cubes", 0.45), ("mesh_reduction", 0.8)):
+        stages[stage] = surface_clock.stages[stage]
+        notify(stage, fraction, f"{messages[stage]} ({stages[stage]:.2f} s)")
+    report["graph_and_surface_wall_seconds"] = time.perf_counter() - wall_start
     with clock("weights", 1.0):
         skin = skin_weights(reduction, reduced, vertex_voxel)
         clock.message = f"{skin[1].shape[0]} nonzero weights"
 
-    report.update(initial_faces=int(mesh0.faces.shape[0]), total_seconds=float(sum(report["stages"].values())))
+    # the stages' wall time: the graph and the surface stages overlap
+    overlap = stages["graph"] + stages["marching_cubes"] + stages["mesh_reduction"] \
+        - report["graph_and_surface_wall_seconds"]
+    report.update(initial_faces=int(mesh0.faces.shape[0]),
+                  total_seconds=float(sum(report["stages"].values()) - max(0.0, overlap)))
     params = {"particles": int(particles), "edge_factor": float(edge_factor), "reducer": reducer,
               "graph_method": graph_method, "seed": int(seed), "labels": list(volume.labels),
               "min_component_voxels": _component_threshold(volume, min_component_voxels)}
@@ -149,6 +159,22 @@ def build_dual_model(volume: Volume, *, particles: int = 2100, edge_factor: floa
                      voxel_label=voxel_label, structures=volume.structures)
     validate(model)
     return model
+
+
+def _surface_stages(clock: "_StageClock", mask: np.ndarray, spacing: np.ndarray, voxels: np.ndarray,
+                    reducer: str, edge_factor: float, seed: int):
+    """Marching cubes (map g) and the mesh reduction (map h), timed into ``clock``; with
+    each stage's message."""
+    messages = {}
+    with clock("marching_cubes", 0.45):
+        mesh0 = surface.extract_surface(mask, spacing)
+        vertex_voxel = _voxel_rows(voxels, mesh0.vertex_voxel_ijk, mask.shape)
+        messages["marching_cubes"] = f"{mesh0.vertices.shape[0]} vertices, {mesh0.faces.shape[0]} triangles"
+    with clock("mesh_reduction", 0.8):
+        reduced = mesh_reduce.reduce_mesh(mesh0.vertices, mesh0.faces, method=reducer,
+                                          edge_factor=edge_factor, seed=seed)
+        messages["mesh_reduction"] = f"{reduced.vertices.shape[0]} vertices, {reduced.faces.shape[0]} triangles"
+    return mesh0, vertex_voxel, reduced, messages
 
 
 def particles_and_edges(voxels: np.ndarray, voxel_particle: np.ndarray, spacing: np.ndarray, *,
