@@ -220,6 +220,39 @@ def _play_demo(model: Any, *, frames_hz: float = 30.0) -> list[Any]:
     return strokes
 
 
+def _twins_child(model_bytes: bytes) -> tuple[list[str], float]:
+    """In the second process: run the parallel twins on the model; what it compiled."""
+    from msgs_py import codecs
+    from std_msgs.msg import UInt8MultiArray
+
+    with compile_notices(stream=None) as log:
+        _parallel_kernels(codecs.model_from_msg(UInt8MultiArray(data=model_bytes)))
+    return list(log.compiled), log.seconds
+
+
+class _TwinsProcess:
+    """:func:`_twins_child` in a spawned process (a fresh interpreter, this environment)."""
+
+    def __init__(self, model_bytes: Any) -> None:
+        import concurrent.futures
+        import multiprocessing
+
+        self._pool = concurrent.futures.ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        self._future = self._pool.submit(_twins_child, bytes(model_bytes))
+        self.compiled: list[str] = []
+        self.seconds = 0.0
+
+    def wait(self) -> None:
+        try:
+            self.compiled, self.seconds = self._future.result()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Stop it (waits for a compile under way: a kernel is not left half-written)."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
 def warm(*, phantom_scale: float = 1.0, progress: Callable[[str], None] | None = None) -> WarmReport:
     """Compile (or load from the cache) every kernel the CLI and the nodes call.
 
@@ -234,7 +267,7 @@ def warm(*, phantom_scale: float = 1.0, progress: Callable[[str], None] | None =
     -------
     WarmReport
     """
-    from dual_model_builder import cut, mesh_reduce, phantom, pipeline, weights
+    from dual_model_builder import phantom, pipeline
     from msgs_py import codecs
 
     say = progress or (lambda line: None)
@@ -249,25 +282,46 @@ def warm(*, phantom_scale: float = 1.0, progress: Callable[[str], None] | None =
 
         volume = phantom.make_phantom(scale=phantom_scale)
         model = part("build", lambda: pipeline.build_dual_model(volume))
-        part("build-2", lambda: pipeline.build_dual_model(
-            phantom.make_phantom(scale=min(phantom_scale, 0.5)), particles=300, graph_method="greedy",
-            reducer="quadric"))
-        received = codecs.model_from_msg(codecs.model_to_msg(model))
-        strokes = part("sim+bridge", lambda: _play_demo(received))
-        if not strokes:
-            raise RuntimeError(f"palpate warm: the demo script {_DEMO_SCRIPT} made no cut stroke")
-
-        def cuts() -> None:
-            result = cut.cut_model(model, strokes[0])
-            cut.cut_model(model, strokes[0], incremental=False)
-            _play_demo(codecs.model_from_msg(codecs.model_to_msg(result.model)), frames_hz=2.0)
-
-        part("cut", cuts)
-        if _twins_run():  # one core: the twins are never run
-            part("parallel", lambda: _parallel_kernels(received))
-        part("checks", lambda: (mesh_reduce.mesh_report(model.vertices, model.faces),
-                                weights.top_k(model.weights_indptr, model.weights_indices, model.weights_data)))
+        # The parallel twins compile in a second process meanwhile (numba compiles one
+        # kernel at a time per process; they took 21 s of a 65 s warm on two cores).
+        twins = _TwinsProcess(codecs.model_to_msg(model).data) if _twins_run() else None
+        try:
+            _warm_the_rest(part, model, phantom_scale, twins, log, say)
+        finally:
+            if twins is not None:
+                twins.close()
     report.compiled = list(log.compiled)
     report.compile_seconds = log.seconds
     report.unreached = unreached_kernels()
     return report
+
+
+def _warm_the_rest(part: Callable[[str, Callable[[], Any]], Any], model: Any, phantom_scale: float,
+                   twins: _TwinsProcess | None, log: CompileLog, say: Callable[[str], None]) -> None:
+    """:func:`warm`'s parts after the first build, the twins' process running meanwhile."""
+    from dual_model_builder import cut, mesh_reduce, phantom, pipeline, weights
+    from msgs_py import codecs
+
+    part("build-2", lambda: pipeline.build_dual_model(
+        phantom.make_phantom(scale=min(phantom_scale, 0.5)), particles=300, graph_method="greedy",
+        reducer="quadric"))
+    received = codecs.model_from_msg(codecs.model_to_msg(model))
+    strokes = part("sim+bridge", lambda: _play_demo(received))
+    if not strokes:
+        raise RuntimeError(f"palpate warm: the demo script {_DEMO_SCRIPT} made no cut stroke")
+
+    def cuts() -> None:
+        result = cut.cut_model(model, strokes[0])
+        cut.cut_model(model, strokes[0], incremental=False)
+        _play_demo(codecs.model_from_msg(codecs.model_to_msg(result.model)), frames_hz=2.0)
+
+    part("cut", cuts)
+    if twins is not None:  # one core: the twins are never run
+        # loaded here from what the second process compiled (and counted for it)
+        part("parallel", lambda: (twins.wait(), _parallel_kernels(received)))
+        log.compiled.extend(twins.compiled)
+        log.seconds += twins.seconds
+        say(f"{'':<10} {len(twins.compiled)} parallel kernels compiled in a second process "
+            f"({twins.seconds:.1f} s)")
+    part("checks", lambda: (mesh_reduce.mesh_report(model.vertices, model.faces),
+                            weights.top_k(model.weights_indptr, model.weights_indices, model.weights_data)))
