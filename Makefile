@@ -56,7 +56,7 @@ test-fast: setup
 	$(PY) -m pytest $(XDIST) -m "not slow and not browser" $(PYTEST_ARGS)
 
 bench: setup
-	for b in build graph mesh sim wire bridge cut versions; do [ -f bench/$$b.py ] && $(PY) bench/$$b.py || true; done
+	for b in build graph mesh sim threads wire bridge cut versions; do [ -f bench/$$b.py ] && $(PY) bench/$$b.py || true; done
 
 # The 10-minute load and soak of the whole node set (issue 7); `make soak ARGS=--quick` for ~2.5 min.
 soak: setup
