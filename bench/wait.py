@@ -397,15 +397,19 @@ def case_ct_build(tmp: Path, env: dict[str, str], repeat: int) -> dict[str, Any]
             if result["rc"] != 0:
                 raise SystemExit(f"palpate build {CT} failed:\n{result['stderr'][-3000:]}")
             stages = stage_seconds(result["stderr"])
+            # the CLI's last line: load + the stages' wall time (graph and surface overlap) + write
+            built = re.search(r"^built .*, ([0-9.]+) s$", result["stdout"], re.MULTILINE)
+            inside = float(built.group(1)) if built else sum(stages.values())
             samples.append({"wall_s": result["wall_s"], "cpu_s": result["cpu_s"], "stages": stages,
-                            "compile_lines": result["stderr"].count("compiling numba kernel")})
+                            "inside_s": inside, "compile_lines": result["stderr"].count("compiling numba kernel")})
     load = summary([s["stages"].get("load", 0.0) for s in samples])
-    stage = summary([sum(s["stages"].get(k, 0.0) for k in STAGES) for s in samples])
-    rest = summary([s["wall_s"] - s["stages"].get("load", 0.0) - s["stages"].get("write", 0.0)
-                    - sum(s["stages"].get(k, 0.0) for k in STAGES) for s in samples])
+    stage = summary([s["inside_s"] - s["stages"].get("load", 0.0) - s["stages"].get("write", 0.0)
+                     for s in samples])
+    rest = summary([s["wall_s"] - s["inside_s"] for s in samples])
     return row("`palpate build ct_train_1002_label.nii.gz --labels 205 -o ct.npz`", samples, loads.samples,
                load_s=load, stage_s=stage, startup_s=rest,
-               notes=f"load {fmt(load)} s, stages {fmt(stage)} s, start-up and the rest {fmt(rest)} s")
+               notes=f"load {fmt(load)} s, stages {fmt(stage)} s (wall: the graph and the surface side by side), "
+                     f"start-up and the rest {fmt(rest)} s")
 
 
 _LOAD_CODE = """
