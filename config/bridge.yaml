@@ -22,7 +22,7 @@ palpate_bridge:
     rerun_graph_every: 4         # ... every n-th Rerun frame (7.6 k edges cost ~4 ms a frame)
     rerun_grpc_port: 0           # viewer gRPC port (0 = Rerun's default for spawn, a free one for serve)
     rerun_web_port: 0            # web viewer HTTP port for serve (0 = a free one)
-    skin_threads: 1              # numba threads for skinning in the bridge; 0 = numba's default
+    skin_threads: 1              # threads for skinning in the bridge: 1 serial, N parallel (same result), 0 auto
     raycast_backend: auto        # auto | embree | numba: ray casting on the deformed surface
     frame_id: palpate_model      # frame stamped on /touch and /cut
     diagnostics_period_s: 1.0    # /diagnostics period [s]

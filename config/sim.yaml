@@ -9,7 +9,7 @@ palpate_sim:
     frame_id: palpate_model      # frame of the rest particles, stamped on poses; touches in another frame are refused
     queue_size: 256              # most touch events waiting for the next step (moves of one touch coalesce)
     diagnostics_period_s: 1.0    # /diagnostics period [s]
-    threads: 1                   # numba threads of the solver (process-wide); 0 = one per core
+    threads: 0                   # the step's threads: 0 = auto (one under 8 000 particles, else the faster of one and all cores, timed), N = at most N
     pin_reattach_factor: 1.5     # on a new model, keep a pin if a particle lies within this many median edge lengths
     touch_timeout_s: 3.0         # end an unpinned touch not heard of (KEEP_ALIVE counts) this long [s]; 0 = never
     keep_pins_on_exit: false     # keep the pins file on a clean exit too (false: only a crash keeps the pins)
