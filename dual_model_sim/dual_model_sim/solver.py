@@ -209,8 +209,7 @@ class Simulation:
         edges = np.asarray(model.edges, dtype=np.int64).reshape(-1, 2)
         self._group_ptr, self._group_idx, _ = build_groups(self._rank[edges] if edges.size else edges, n)
         # the groups' blocks: one (serial), and one per thread for the parallel kernels
-        self._splits = {t: _threads.partition(self._group_ptr, self._group_idx, n, t,
-                                              row_cost=_threads.GROUP_COST)
+        self._splits = {t: _threads.partition(self._group_ptr, self._group_idx, n, t)
                         for t in {1, self.max_threads}}
         self._offsets = np.empty((self._group_idx.shape[0], 3))
         self._rest_centroid = np.empty((n, 3))

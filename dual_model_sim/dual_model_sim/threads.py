@@ -22,10 +22,6 @@ AUTO = 0
 AUTO_MIN_PARTICLES = 8_000
 #: Mesh vertices from which auto may skin on several threads.
 AUTO_MIN_VERTICES = 100_000
-#: A shape-matching group's fixed cost (its rotation) in member entries, for the blocks of
-#: the group matching: measured on the CT heart, 62 ns a group against 4.1 ns a member
-#: (blocks of equal members left the one with more groups 4 % slower).
-GROUP_COST = 15.0
 
 
 def available_cores() -> int:
@@ -112,13 +108,9 @@ class Adaptive:
         self.threads, self._timing, self._left = chosen, False, self.period
 
 
-def partition(row_ptr: np.ndarray, columns: np.ndarray, n_columns: int, blocks: int, *,
-              row_cost: float = 0.0):
-    """A scatter's rows in ``blocks`` contiguous blocks of about equal work, and the
+def partition(row_ptr: np.ndarray, columns: np.ndarray, n_columns: int, blocks: int):
+    """A scatter's rows in ``blocks`` contiguous blocks of about equal entries, and the
     columns that rows of two blocks write (a ``kernels.Partition``).
-
-    The work of a row is its entries plus ``row_cost`` (a row's fixed cost in entries:
-    a group's rotation costs as much as ~15 of its members, measured on the CT heart).
 
     ``row_ptr`` (R+1,) and ``columns`` (E,) are the scatter's CSR: row r writes the columns
     ``columns[row_ptr[r]:row_ptr[r + 1]]`` (groups → members, faces → corners).  Each
@@ -132,8 +124,7 @@ def partition(row_ptr: np.ndarray, columns: np.ndarray, n_columns: int, blocks: 
     columns = np.asarray(columns, dtype=np.int64)
     n_rows = row_ptr.shape[0] - 1
     blocks = max(1, min(int(blocks), n_rows))
-    work = row_ptr + float(row_cost) * np.arange(n_rows + 1)
-    cuts = np.searchsorted(work, work[-1] * np.arange(1, blocks) / blocks)
+    cuts = np.searchsorted(row_ptr, row_ptr[-1] * np.arange(1, blocks) / blocks)
     block_ptr = np.unique(np.concatenate([[0], cuts, [n_rows]])).astype(np.uint64)
     boundary = np.zeros(n_columns, dtype=np.uint8)
     empty = np.zeros(0, dtype=np.uint32)
