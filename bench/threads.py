@@ -103,7 +103,7 @@ def measure(model, name: str, *, rounds: int, frames: int, threads: int) -> dict
     same = all(np.array_equal(one.sim.positions, v.sim.positions)
                and np.array_equal(one.sim.orientations, v.sim.orientations)
                and all(np.array_equal(a, b) for a, b in zip(one.out, v.out)) for v in variants.values())
-    chooser = auto.sim.adaptive
+    chooser = auto.sim.kernel_threads.adaptive
     return {"model": name, "particles": model.n_particles, "vertices": model.n_vertices,
             "threads": variants["N"].threads,
             **{f"{key}_frame_ms": 1e3 * statistics.median(walls[key]) for key in variants},
@@ -113,8 +113,8 @@ def measure(model, name: str, *, rounds: int, frames: int, threads: int) -> dict
             "best_ratio": min(walls["1"]) / min(walls["N"]),
             "load": [min(loads), max(loads)], "bitwise_equal": bool(same),
             "auto_step_threads": "1 (small model)" if chooser is None else chooser.chosen,
-            "auto_skin_threads": ("1 (small mesh)" if auto.skinner.adaptive is None
-                                  else auto.skinner.adaptive.chosen)}
+            "auto_skin_threads": ("1 (small mesh)" if auto.skinner.kernel_threads.adaptive is None
+                                  else auto.skinner.kernel_threads.adaptive.chosen)}
 
 
 def _spin() -> None:

@@ -198,17 +198,17 @@ def test_bad_thread_counts_are_refused(bad):
 def test_auto_keeps_a_small_model_on_one_thread():
     sim, skinner = Simulation(small_model(0), threads=0), Skinner(small_model(0), threads=0)
     assert sim.threads == skinner.threads == 1
-    assert sim.adaptive is None and skinner.adaptive is None
+    assert sim.kernel_threads.adaptive is None and skinner.kernel_threads.adaptive is None
 
 
 @two_cores
 def test_auto_times_both_on_a_large_model(monkeypatch):
     monkeypatch.setattr(threads, "AUTO_MIN_PARTICLES", 100)
     sim = Simulation(small_model(0), threads=0)
-    assert sim.max_threads == 2 and sim.adaptive is not None
+    assert sim.kernel_threads.max_threads == 2 and sim.kernel_threads.adaptive is not None
     reference = Simulation(small_model(0), threads=1)
-    for _ in range(2 * (sim.adaptive.trial + 1)):
+    for _ in range(2 * (sim.kernel_threads.adaptive.trial + 1)):
         sim.step()
         reference.step()
-    assert set(sim.adaptive.times) == {1, 2} and sim.adaptive.chosen in (1, 2)
+    assert set(sim.kernel_threads.adaptive.times) == {1, 2} and sim.kernel_threads.adaptive.chosen in (1, 2)
     np.testing.assert_array_equal(sim.positions, reference.positions)

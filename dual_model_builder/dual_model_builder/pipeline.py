@@ -126,7 +126,8 @@ def build_dual_model(volume: Volume, *, particles: int = 2100, edge_factor: floa
     # graph is reduced (their kernels release the interpreter lock), and its stages are
     # reported after the graph's, in the usual order.  Measured on MM-WHS 1002 label 205:
     # 1.00-1.10 s one after the other, 0.62-0.79 s side by side on two cores.
-    surface_clock = _StageClock({}, lambda stage, fraction, message: None)
+    surface_progress: list[tuple[str, float, str]] = []  # told after the graph's, in order
+    surface_clock = _StageClock({}, lambda *call: surface_progress.append(call))
     wall_start = time.perf_counter()
     with ThreadPoolExecutor(1, thread_name_prefix="build-surface") as pool:
         made = pool.submit(_surface_stages, surface_clock, mask, spacing, voxels, reducer, edge_factor, seed)
@@ -137,10 +138,10 @@ def build_dual_model(volume: Volume, *, particles: int = 2100, edge_factor: floa
                 reduction = particles_and_edges(voxels, reduction.voxel_particle, spacing,
                                                 method=graph_method, rounds=reduction.rounds)
             clock.message = f"{n_voxels} voxels -> {reduction.particles.shape[0]} particles"
-        mesh0, vertex_voxel, reduced, messages = made.result()
-    for stage, fraction in (("marching_cubes", 0.45), ("mesh_reduction", 0.8)):
-        stages[stage] = surface_clock.stages[stage]
-        notify(stage, fraction, f"{messages[stage]} ({stages[stage]:.2f} s)")
+        mesh0, vertex_voxel, reduced = made.result()
+    stages.update(surface_clock.stages)
+    for call in surface_progress:
+        notify(*call)
     report["graph_and_surface_wall_seconds"] = time.perf_counter() - wall_start
     with clock("weights", 1.0):
         skin = skin_weights(reduction, reduced, vertex_voxel)
@@ -163,18 +164,16 @@ def build_dual_model(volume: Volume, *, particles: int = 2100, edge_factor: floa
 
 def _surface_stages(clock: "_StageClock", mask: np.ndarray, spacing: np.ndarray, voxels: np.ndarray,
                     reducer: str, edge_factor: float, seed: int):
-    """Marching cubes (map g) and the mesh reduction (map h), timed into ``clock``; with
-    each stage's message."""
-    messages = {}
+    """Marching cubes (map g) and the mesh reduction (map h), timed into ``clock``."""
     with clock("marching_cubes", 0.45):
         mesh0 = surface.extract_surface(mask, spacing)
         vertex_voxel = _voxel_rows(voxels, mesh0.vertex_voxel_ijk, mask.shape)
-        messages["marching_cubes"] = f"{mesh0.vertices.shape[0]} vertices, {mesh0.faces.shape[0]} triangles"
+        clock.message = f"{mesh0.vertices.shape[0]} vertices, {mesh0.faces.shape[0]} triangles"
     with clock("mesh_reduction", 0.8):
         reduced = mesh_reduce.reduce_mesh(mesh0.vertices, mesh0.faces, method=reducer,
                                           edge_factor=edge_factor, seed=seed)
-        messages["mesh_reduction"] = f"{reduced.vertices.shape[0]} vertices, {reduced.faces.shape[0]} triangles"
-    return mesh0, vertex_voxel, reduced, messages
+        clock.message = f"{reduced.vertices.shape[0]} vertices, {reduced.faces.shape[0]} triangles"
+    return mesh0, vertex_voxel, reduced
 
 
 def particles_and_edges(voxels: np.ndarray, voxel_particle: np.ndarray, spacing: np.ndarray, *,

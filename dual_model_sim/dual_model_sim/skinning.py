@@ -14,8 +14,6 @@ them rather than copies; the builder's twins are explained at the kernels.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from msgs_py.model_file import DualModel
@@ -56,8 +54,8 @@ class Skinner:
         Weight of each influence, rows sum to 1 (padding: 0).
     counts : (V,) int32
         Real influences per vertex.
-    max_threads : int
-        Most threads the skinning runs on (:attr:`threads`: the next one's).
+    kernel_threads : dual_model_sim.threads.KernelThreads
+        Most threads the skinning runs on, and auto's timing (:attr:`threads`: the next one's).
     """
 
     def __init__(self, model: DualModel, *, k: int = 8, normals: str = "mesh",
@@ -112,17 +110,15 @@ class Skinner:
         self._rigid_bone = rigid_bone[rigid]
         self._open_vertices = np.flatnonzero(~rigid).astype(np.uint32)
         self._open_faces = _interleave_faces(open_faces)
-        #: Most threads a skinning may run on (``threads``, or auto's choice by size).
-        self.max_threads = _threads.resolve(threads, n_vertices, _threads.AUTO_MIN_VERTICES)
-        #: Auto on a large mesh: times one thread against ``max_threads`` where it runs.
-        self.adaptive = (_threads.Adaptive(self.max_threads)
-                         if threads == _threads.AUTO and self.max_threads > 1 else None)
+        #: The skinning's threads (and, on auto, their timing).
+        self.kernel_threads = _threads.KernelThreads(threads, n_vertices, _threads.AUTO_MIN_VERTICES)
+        most = self.kernel_threads.max_threads
         # the mesh-normal kernel's lists per thread count; the parallel twin runs the
         # rigid-fan kernel with every vertex open where rigid fans are not worth it
         self._normals = {1: (self._open_faces, self._open_vertices, self._rigid_vertices,
                              self._rigid_bone)}
-        if self.max_threads > 1:
-            self._normals[self.max_threads] = self._normals[1] if self._use_rigid_fans else (
+        if most > 1:
+            self._normals[most] = self._normals[1] if self._use_rigid_fans else (
                 self._kernel_faces, np.arange(n_vertices, dtype=np.uint32),
                 np.zeros(0, dtype=np.uint32), np.zeros(0, dtype=np.uint32))
         self._face_normals = {}
@@ -134,7 +130,7 @@ class Skinner:
     @property
     def threads(self) -> int:
         """Threads the next skinning runs on (bitwise the same result on any)."""
-        return self.max_threads if self.adaptive is None else self.adaptive.threads
+        return self.kernel_threads.threads
 
     @property
     def n_vertices(self) -> int:
@@ -172,26 +168,20 @@ class Skinner:
         else:
             vertices = _checked_out(out[0], self.n_vertices, "out vertices")
             normals = _checked_out(out[1], self.n_vertices, "out normals")
-        threads = self.threads
-        run = kernels if threads == 1 else kernels.parallel
-        if threads > 1:
-            _threads.use(threads)
-        start = time.perf_counter()
-        run._bone_transforms(x, q, self._rest_particles, self._bones)
-        if self.normals_mode == "skinned":
-            run._skin_vertices_normals(self._rest_vertices, self._rest_normals, self._ptr,
-                                       self._idx, self._w, self._bones, vertices, normals)
-        else:
-            run._skin_vertices_split(self._rest_vertices, self._single_vertex, self._single_bone,
-                                     self._multi_vertex, self._multi_ptr, self._multi_idx,
-                                     self._multi_w, self._bones, vertices)
-            if self._use_rigid_fans or threads > 1:
-                run._mesh_normals(vertices, *self._normals[threads], self._rest_normals,
-                                  self._bones, normals, *self._face_normals[threads])
+        with self.kernel_threads.call() as (threads, run):
+            run._bone_transforms(x, q, self._rest_particles, self._bones)
+            if self.normals_mode == "skinned":
+                run._skin_vertices_normals(self._rest_vertices, self._rest_normals, self._ptr,
+                                           self._idx, self._w, self._bones, vertices, normals)
             else:
-                kernels._vertex_normals(vertices, self._kernel_faces, normals)
-        if self.adaptive is not None:
-            self.adaptive.record(time.perf_counter() - start)
+                run._skin_vertices_split(self._rest_vertices, self._single_vertex, self._single_bone,
+                                         self._multi_vertex, self._multi_ptr, self._multi_idx,
+                                         self._multi_w, self._bones, vertices)
+                if self._use_rigid_fans or threads > 1:
+                    run._mesh_normals(vertices, *self._normals[threads], self._rest_normals,
+                                      self._bones, normals, *self._face_normals[threads])
+                else:
+                    kernels._vertex_normals(vertices, self._kernel_faces, normals)
         return vertices, normals
 
     @property

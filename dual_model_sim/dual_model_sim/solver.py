@@ -187,11 +187,9 @@ class Simulation:
         if not np.all(np.isfinite(rest)):
             raise ValueError("model particles contain NaN or inf")
         n = rest.shape[0]
-        #: Most threads a step may run on (``threads``, or auto's choice by size).
-        self.max_threads = _threads.resolve(threads, n, _threads.AUTO_MIN_PARTICLES)
-        #: Auto on a large model: times one thread against ``max_threads`` where it runs.
-        self.adaptive = (_threads.Adaptive(self.max_threads)
-                         if threads == _threads.AUTO and self.max_threads > 1 else None)
+        #: The step's threads (and, on auto, their timing).
+        self.kernel_threads = _threads.KernelThreads(threads, n, _threads.AUTO_MIN_PARTICLES)
+        most = self.kernel_threads.max_threads
         mass, moments = particle_mass_and_moments(model)
         # model order, for the accessors
         self._rest_model = rest
@@ -210,7 +208,7 @@ class Simulation:
         self._group_ptr, self._group_idx, _ = build_groups(self._rank[edges] if edges.size else edges, n)
         # the groups' blocks: one (serial), and one per thread for the parallel kernels
         self._splits = {t: _threads.partition(self._group_ptr, self._group_idx, n, t)
-                        for t in {1, self.max_threads}}
+                        for t in {1, most}}
         self._offsets = np.empty((self._group_idx.shape[0], 3))
         self._rest_centroid = np.empty((n, 3))
         self._group_mass = np.empty(n)
@@ -232,8 +230,8 @@ class Simulation:
         self._work = kernels.Work(
             x_start=np.empty((n, 3)), x_pred=np.empty((n, 3)), x_next=np.empty((n, 3)),
             touch_target=np.zeros((n, 3)), centroid=np.empty((n, 3)),
-            goal_sum=np.empty((n + self._splits[self.max_threads].blocks.shape[0] - 1, 3)),
-            frame=np.empty((n if self.max_threads > 1 else 0, 12)),
+            goal_sum=np.empty((n + self._splits[most].blocks.shape[0] - 1, 3)),
+            frame=np.empty((n if most > 1 else 0, 12)),
             q_start=np.empty((n, 4)), q_iter=np.empty((n, 4)), q_next=np.empty((n, 4)),
             # per particle: m Q C (9) | m (x - centre) (3)
             terms_a=np.empty((n, 12)), terms_b=np.empty((n, 12)), rot=np.empty((n, 3, 3)),
@@ -253,7 +251,7 @@ class Simulation:
     @property
     def threads(self) -> int:
         """Threads the next step runs on (bitwise the same result on any)."""
-        return self.max_threads if self.adaptive is None else self.adaptive.threads
+        return self.kernel_threads.threads
 
     @property
     def params(self) -> SolverParams:
@@ -602,14 +600,8 @@ class Simulation:
             tether_weight=1.0 / max(prm.tether_compliance, MIN_COMPLIANCE) if prm.tether else 0.0,
             decay=math.exp(-prm.damping * h), max_speed=float(prm.max_speed),
             max_angular_speed=float(prm.max_angular_speed))
-        threads = self.threads
-        if threads > 1:
-            _threads.use(threads)
-        kernel_start = time.perf_counter()
-        (kernels if threads == 1 else kernels.parallel)._integrate(
-            self._state, self._groups_by_threads[threads], self._links, settings, work)
-        if self.adaptive is not None:
-            self.adaptive.record(time.perf_counter() - kernel_start)
+        with self.kernel_threads.call() as (threads, run):
+            run._integrate(self._state, self._groups_by_threads[threads], self._links, settings, work)
         limit = self._params.divergence_factor * self._radius
         code, energy, max_speed, max_angular_speed = kernels._health(
             self._x, self._q, self._v, self._w, self._mass, self._centre, limit, work.speed,

@@ -13,8 +13,14 @@ from __future__ import annotations
 
 import os
 import statistics
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from types import ModuleType, SimpleNamespace
 
 import numpy as np
+
+from . import kernels
 
 #: ``threads`` value that picks by size and by timing.
 AUTO = 0
@@ -108,6 +114,35 @@ class Adaptive:
         self.threads, self._timing, self._left = chosen, False, self.period
 
 
+class KernelThreads:
+    """The threads of one model's kernels (a :class:`~dual_model_sim.solver.Simulation`'s
+    step, a :class:`~dual_model_sim.skinning.Skinner`'s skinning): ``threads`` resolved
+    for the model's ``size`` (:func:`resolve`), and on auto the :class:`Adaptive` timing."""
+
+    def __init__(self, threads: int, size: int, auto_min: int) -> None:
+        #: Most threads a call may run on.
+        self.max_threads = resolve(threads, size, auto_min)
+        #: Auto on a large model: times one thread against ``max_threads`` where it runs.
+        self.adaptive = Adaptive(self.max_threads) if threads == AUTO and self.max_threads > 1 else None
+
+    @property
+    def threads(self) -> int:
+        """Threads the next call runs on (bitwise the same result on any)."""
+        return self.max_threads if self.adaptive is None else self.adaptive.threads
+
+    @contextmanager
+    def call(self) -> Iterator[tuple[int, ModuleType | SimpleNamespace]]:
+        """One call: ``(threads, the kernels to call)`` (the serial ones or their twins),
+        with numba's count set for this thread; its wall time goes to the timing."""
+        threads = self.threads
+        if threads > 1:
+            use(threads)
+        start = time.perf_counter()
+        yield threads, (kernels if threads == 1 else kernels.parallel)
+        if self.adaptive is not None:
+            self.adaptive.record(time.perf_counter() - start)
+
+
 def partition(row_ptr: np.ndarray, columns: np.ndarray, n_columns: int, blocks: int):
     """A scatter's rows in ``blocks`` contiguous blocks of about equal entries, and the
     columns that rows of two blocks write (a ``kernels.Partition``).
@@ -118,8 +153,6 @@ def partition(row_ptr: np.ndarray, columns: np.ndarray, n_columns: int, blocks: 
     them in; the scatter sends them to a spare column per block (``C + b``) instead.  One
     block gives the serial scatter: no boundary, the targets are ``columns``.
     """
-    from .kernels import Partition
-
     row_ptr = np.asarray(row_ptr, dtype=np.int64)
     columns = np.asarray(columns, dtype=np.int64)
     n_rows = row_ptr.shape[0] - 1
@@ -129,7 +162,7 @@ def partition(row_ptr: np.ndarray, columns: np.ndarray, n_columns: int, blocks: 
     boundary = np.zeros(n_columns, dtype=np.uint8)
     empty = np.zeros(0, dtype=np.uint32)
     if block_ptr.shape[0] <= 2 or columns.shape[0] == 0:
-        return Partition(block_ptr, boundary, columns.astype(np.uint32), np.zeros(n_rows, dtype=np.uint8),
+        return kernels.Partition(block_ptr, boundary, columns.astype(np.uint32), np.zeros(n_rows, dtype=np.uint8),
                          empty, np.zeros(1, dtype=np.uint64), empty, np.zeros(0, dtype=np.uint64))
     row_of = np.repeat(np.arange(n_rows), np.diff(row_ptr))
     block_of = np.searchsorted(block_ptr.astype(np.int64), row_of, side="right") - 1
@@ -148,5 +181,5 @@ def partition(row_ptr: np.ndarray, columns: np.ndarray, n_columns: int, blocks: 
     listed = np.flatnonzero(crossing)
     ptr = np.zeros(listed.shape[0] + 1, dtype=np.uint64)
     np.cumsum(np.bincount(columns[entries], minlength=n_columns)[listed], out=ptr[1:])
-    return Partition(block_ptr, boundary, targets, left_out, listed.astype(np.uint32), ptr,
+    return kernels.Partition(block_ptr, boundary, targets, left_out, listed.astype(np.uint32), ptr,
                      row_of[entries].astype(np.uint32), entries.astype(np.uint64))
