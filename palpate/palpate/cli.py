@@ -22,6 +22,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from .options import add_labels_option
+
 PHANTOM = "phantom"
 
 # Each verb imports what it needs when it runs (the imports inside the functions below):
@@ -60,8 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     build = commands.add_parser("build", help="build a dual model from a segmented volume")
     build.add_argument("input", help=f"NIfTI/NRRD/MHA/MHD/NPY/NPZ file, DICOM folder, or '{PHANTOM}'")
     build.add_argument("-o", "--output", required=True, help="the dual-model .npz to write")
-    build.add_argument("--labels", type=_int_list, default=None,
-                       help="foreground label values, e.g. 205 or 1,2 (a binary mask needs none)")
+    add_labels_option(build, help="foreground label values (a binary mask needs none)")
     build.add_argument("--particles", type=int, default=2100, help="target particle count (default 2100)")
     build.add_argument("--edge-factor", type=float, default=1.9,
                        help="reduced edges end longer than this x the initial mean edge (default 1.9)")
@@ -112,13 +113,6 @@ def _parser() -> argparse.ArgumentParser:
     commands.add_parser("replay", help="re-simulate a recording and compare every pose frame")
     commands.add_parser("device", help="a simulated haptic device: scripted press, grab and pin at 1 kHz")
     return parser
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        return [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected integers separated by commas, got {text!r}") from None
 
 
 def _float_list(text: str) -> list[float]:

@@ -46,6 +46,7 @@ from msgs_py.diagnostics import values_of
 from touch_bridge.script import load_script
 
 from .launch import NodeSet
+from .options import add_labels_option
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_SCRIPT = REPO / "examples" / "demo_strokes.yaml"
@@ -65,7 +66,7 @@ CUT_WAIT_S = 20.0
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="palpate demo", description=__doc__.split("\n\n")[0])
     parser.add_argument("--input", metavar="FILE", help="segmented volume (default: the embedded phantom)")
-    parser.add_argument("--labels", metavar="L", type=int, nargs="+", help="label values of the foreground")
+    add_labels_option(parser, help="label values of the foreground")
     parser.add_argument("--particles", type=int, default=None, help="graph particles (default: config, 2100)")
     parser.add_argument("--phantom-scale", type=float, default=None, help="phantom grid scale (default 1.0)")
     view = parser.add_mutually_exclusive_group()

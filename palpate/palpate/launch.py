@@ -39,6 +39,8 @@ import yaml
 
 from msgs_py import names
 
+from .options import add_labels_option
+
 __all__ = ["MODEL_CACHE_KEEP", "NODES", "NodeSet", "NodeSpec", "cached_model_path", "config_dir",
            "model_cache_dir", "up"]
 
@@ -362,8 +364,7 @@ def _parser() -> argparse.ArgumentParser:
         "with their config/<node>.yaml; Ctrl-C or SIGTERM stops them all.")
     parser.add_argument("--input", metavar="FILE", default=None,
                         help="segmented volume for the builder (default: the embedded phantom)")
-    parser.add_argument("--labels", metavar="L", type=int, nargs="+", default=None,
-                        help="label values that form the foreground (default: every non-zero voxel)")
+    add_labels_option(parser, help="label values that form the foreground (default: every non-zero voxel)")
     parser.add_argument("--particles", type=int, default=None, help="target number of graph particles")
     parser.add_argument("--output", metavar="FILE", default=None,
                         help="builder saves the model here (and republishes it on restart); default: "
