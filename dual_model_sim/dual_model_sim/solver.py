@@ -37,6 +37,7 @@ restored, velocities zeroed) and reported; speeds are clamped every sub-step.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -46,6 +47,8 @@ import numpy as np
 from msgs_py.model_file import DualModel
 
 from . import kernels, materials, threads as _threads
+from .snapshot import Snapshot
+from .virtual import ProbeState, TouchState
 from .params import MIN_COMPLIANCE, SolverParams, validate
 
 #: Density used for particle masses (kg/m³, myocardium ~1060): masses, energies and the
@@ -98,57 +101,6 @@ class StepReport:
     max_angular_speed: float
     kinetic_energy: float
     touches: int
-
-
-@dataclass
-class TouchState:
-    """A virtual particle: a touch (finger down) and/or a pin.
-
-    Attributes
-    ----------
-    touch_id : str
-    particles : (k,) int32
-        Model particles it is tied to: the k nearest to the touched point (nearest
-        first), or with ``touch_radius`` > 0 every particle with voxels within it.
-    offsets : (k, 3) float64
-        The linked point in each particle's rest frame: link l pulls
-        ``x_j + R_j offsets[l]`` to ``target + goals[l]``.
-    anchor_rest : (3,) float64
-        The touched point in the rest configuration (mean of ``x̄_j + offsets - goals``),
-        metres.
-    target : (3,) float64
-        Where the virtual particle is now, metres, model frame.
-    active : bool
-        The finger is down (begun and not ended).
-    pinned : bool
-        Pinned: the virtual particle stays after the touch ends.
-    goals : (k, 3) float64
-        Each link's goal relative to ``target``, metres, model frame: zeros for a grab of
-        the k nearest particles (every link holds the touched point itself); for a
-        radius grab, where the centre of the particle's grabbed voxels was relative to
-        the touched point, so the grabbed patch translates with the virtual particle.
-    shares : (k,) float64
-        Each link's stiffness relative to a full link: 1, or for a radius grab the
-        fraction of the particle's voxels inside the radius.
-    """
-
-    touch_id: str
-    particles: np.ndarray
-    offsets: np.ndarray
-    anchor_rest: np.ndarray
-    target: np.ndarray
-    active: bool = True
-    pinned: bool = False
-    goals: np.ndarray | None = None  # None: zeros
-    shares: np.ndarray | None = None  # None: ones
-
-    def __post_init__(self) -> None:
-        k = len(self.particles)
-        self.goals = np.zeros((k, 3)) if self.goals is None else np.asarray(self.goals, dtype=np.float64)
-        self.shares = np.ones(k) if self.shares is None else np.asarray(self.shares, dtype=np.float64)
-        if self.goals.shape != (k, 3) or self.shares.shape != (k,):
-            raise ValueError(f"touch {self.touch_id!r}: goals must be ({k}, 3) and shares ({k},), "
-                             f"got {self.goals.shape} and {self.shares.shape}")
 
 
 class Simulation:
@@ -237,6 +189,9 @@ class Simulation:
             terms_a=np.empty((n, 12)), terms_b=np.empty((n, 12)), rot=np.empty((n, 3, 3)),
             touch_weight=np.zeros(n), speed=np.zeros(n), angular_speed=np.zeros(n))
         self._touches: dict[str, TouchState] = {}
+        self._probes: dict[str, ProbeState] = {}
+        #: (P,) each group's volumetric stress, Pa (internal order; the Poisson term's multiplier)
+        self._pressure = np.zeros(n)
         self._apply_material(params)
         self.time_s = 0.0
         self.steps = 0
@@ -331,6 +286,49 @@ class Simulation:
         self._q[:] = (q / norm[:, None])[self._order]
         self._v[:] = v[self._order]
         self._w[:] = w[self._order]
+
+    def snapshot(self) -> Snapshot:
+        """The complete state (copies): a :meth:`restore` of it makes the next steps bitwise the same."""
+        return Snapshot(positions=self.positions, orientations=self.orientations,
+                        velocities=self.velocities, angular_velocities=self.angular_velocities,
+                        pressures=np.take(self._pressure, self._rank),
+                        touches=tuple(_copy_touch(t) for t in self._touches.values()),
+                        probes=tuple(p.copy() for p in self._probes.values()),
+                        params=self._params, steps=self.steps, time_s=self.time_s,
+                        diverged_steps=self.diverged_steps)
+
+    def restore(self, snapshot: Snapshot) -> None:
+        """Take the state of ``snapshot`` (from this model's simulation, or one of the same model).
+
+        ``ValueError`` naming the problem, with nothing changed, when it does not fit: another
+        particle count, particles out of range in a touch, invalid parameters.
+        """
+        n = self.n_particles
+        if snapshot.n_particles != n:
+            raise ValueError(f"snapshot has {snapshot.n_particles} particles, the model {n}")
+        for t in snapshot.touches:
+            if t.particles.size and (t.particles.min() < 0 or t.particles.max() >= n):
+                raise ValueError(f"snapshot touch {t.touch_id!r} names particles outside 0..{n - 1}")
+        pressure = _finite_array(snapshot.pressures, (n,), "pressures")
+        _check_params(snapshot.params)
+        previous = self.snapshot()
+        try:
+            self.set_params(snapshot.params)
+            self.set_state(snapshot.positions, snapshot.orientations, velocities=snapshot.velocities,
+                           angular_velocities=snapshot.angular_velocities)
+        except ValueError:
+            self.set_params(previous.params)
+            self.set_state(previous.positions, previous.orientations, velocities=previous.velocities,
+                           angular_velocities=previous.angular_velocities)
+            raise
+        # orientations are stored as given (set_state normalises: a unit quaternion's norm may
+        # differ from 1 in the last bit, and the next step must read the very same bits)
+        self._q[:] = np.asarray(snapshot.orientations, dtype=np.float64)[self._order]
+        self._pressure[:] = pressure[self._order]
+        self._touches = {t.touch_id: _copy_touch(t) for t in snapshot.touches}
+        self._probes = {p.probe_id: p.copy() for p in snapshot.probes}
+        self._links_dirty = True
+        self.steps, self.time_s, self.diverged_steps = snapshot.steps, snapshot.time_s, snapshot.diverged_steps
 
     def reset(self) -> None:
         """Back to the rest pose at rest; touches and pins are released."""
@@ -879,6 +877,12 @@ def _finite_array(value: np.ndarray, shape: tuple[int, ...], name: str) -> np.nd
     if not np.all(np.isfinite(array)):
         raise ValueError(f"{name} contains NaN or inf")
     return array
+
+
+def _copy_touch(t: TouchState) -> TouchState:
+    return dataclasses.replace(t, particles=t.particles.copy(), offsets=t.offsets.copy(),
+                               anchor_rest=t.anchor_rest.copy(), target=t.target.copy(),
+                               goals=t.goals.copy(), shares=t.shares.copy())
 
 
 def _matrices(q: np.ndarray) -> np.ndarray:
