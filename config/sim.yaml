@@ -12,6 +12,7 @@ palpate_sim:
     threads: 0                   # the step's threads: 0 = auto (one under 8 000 particles, else the faster of one and all cores, timed), N = at most N
     pin_reattach_factor: 1.5     # on a new model, keep a pin if a particle lies within this many median edge lengths
     touch_timeout_s: 3.0         # end an unpinned touch not heard of (KEEP_ALIVE counts) this long [s]; 0 = never
+    keyframe_period_s: 1.0       # seconds between keyframes on /palpate_sim/keyframe (the whole state: replay starts there); one after each new model too; 0 = none
     keep_pins_on_exit: false     # keep the pins file on a clean exit too (false: only a crash keeps the pins)
     force_touch_ids: [haptic0]   # touch ids whose ~/touch_force/<id> topics exist from the start (devices)
     # state_dir: folder of the pins file, default $XDG_STATE_HOME/palpate or ~/.local/state/palpate;

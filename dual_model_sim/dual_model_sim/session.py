@@ -39,7 +39,9 @@ from msgs_py.names import DEFAULT_FRAME_ID
 from msgs_py.values import BEGIN, CLICK, END, KEEP_ALIVE, MOVE, PIN, UNPIN, TouchEvent
 
 from . import materials
+from .keyframes import Keyframe, SessionState
 from .params import SolverParams
+from .snapshot import Snapshot
 from .solver import TouchState
 
 __all__ = ["MAX_PINS_FILE_BYTES", "PINS_FORMAT", "PIN_WRITE_INTERVAL_S", "Frame", "PinsFile", "SimSession",
@@ -85,6 +87,7 @@ class SimulationLike(Protocol):
     def set_params(self, params: SolverParams) -> None: ...
     def step(self) -> Any: ...
     def forces(self) -> Mapping[str, np.ndarray]: ...
+    def snapshot(self) -> Snapshot: ...
 
 
 class Frame(NamedTuple):
@@ -778,6 +781,17 @@ class SimSession:
             self._log.info(f"model version {model.version} replaced {previous}: "
                            f"kept pin(s) {kept or 'none'}, dropped pin(s) {dropped or 'none'} "
                            f"(their particles are gone)")
+
+    # ------------------------------------------------------------------ keyframes (the step's thread)
+
+    def keyframe(self) -> Keyframe:
+        """The state after the last step (:mod:`dual_model_sim.keyframes`); ValueError before one."""
+        if self._sim is None or self._step_index == 0:
+            raise ValueError("sim session: no step yet, so no keyframe")
+        # the lists' arrays are replaced, never written to: a shallow copy holds still
+        points = {tid: (rest, target) for tid, (rest, target) in self._touch_points.items()}
+        return Keyframe(self._sim.snapshot(), SessionState(self._step_index - 1, self._version, self.threads,
+                                                           points, tuple(sorted(self._sim_pins))))
 
     # ------------------------------------------------------------------ persisted pins
 

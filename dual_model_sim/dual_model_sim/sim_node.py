@@ -8,7 +8,9 @@ Topics and services (names in ``msgs_py.names``):
   (``~/applied``, ``std_msgs/String`` JSON: the exact input of each frame, for recordings
   and ``palpate replay``), the reaction force of every touch and pin
   (``~/touch_force/<id token>``, ``geometry_msgs/WrenchStamped``, stamped like the
-  frame) and ``/diagnostics``;
+  frame), a keyframe of the sim's whole state every ``keyframe_period_s`` and after each
+  new model (``~/keyframe``, ``std_msgs/UInt8MultiArray``, see
+  :mod:`dual_model_sim.keyframes`; with the real solver only) and ``/diagnostics``;
 - serves ``~/clear_pins`` and ``~/reset`` (``std_srvs/Trigger``).
 
 The node declares, decodes, calls and encodes; the logic is
@@ -39,10 +41,10 @@ from std_msgs.msg import String, UInt8MultiArray
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import InteractiveMarkerFeedback
 
-from dual_model_sim import materials
+from dual_model_sim import keyframes, materials
 from dual_model_sim import params as solver_params
 from dual_model_sim.params import SolverParams
-from dual_model_sim.session import PinsFile, SimSession, StepPacer
+from dual_model_sim.session import Frame, PinsFile, SimSession, StepPacer
 from dual_model_sim.solver import Simulation, warm_up
 from msgs_py import codecs, diagnostics, names, qos
 from msgs_py.diagnostics import BadInputLog, Level
@@ -136,6 +138,9 @@ PARAMETERS: list[tuple[str, Any, ParameterDescriptor]] = [
         "Touch ids whose force topics exist from the start (a device that knows its id then gets "
         "its first force without waiting for discovery); other ids get theirs on their first frame",
         ParameterType.PARAMETER_STRING_ARRAY, read_only=True)),
+    ("keyframe_period_s", 1.0, _descriptor(
+        "Seconds between two keyframes on ~/keyframe (the sim's whole state, what a replay starts from "
+        "mid-recording; one also follows each new model at once); 0 = none [s]", _DOUBLE, low=0.0, high=3600.0)),
     ("keep_pins_on_exit", False, _descriptor(
         "Keep the pins file on a clean exit (SIGINT/SIGTERM) too, so that the next start with the "
         "same model version restores the pins; false = only a crash keeps them", _BOOL, read_only=True)),
@@ -213,6 +218,10 @@ class SimNode(Node):
         self.session.threads = self._threads
         self._poses_pub = self.create_publisher(PointCloud2, names.PARTICLE_POSES, qos.POSES)
         self._applied_pub = self.create_publisher(String, names.APPLIED, qos.APPLIED)
+        # A stand-in simulation (tests) has no snapshot to make keyframes of.
+        self._keyframes = keyframes.KeyframeClock(values["keyframe_period_s"]) if real_solver else None
+        self._keyframe_pub = self.create_publisher(UInt8MultiArray, names.KEYFRAME, qos.KEYFRAME)
+        self._keyframes_published = 0
         self._force_pubs: dict[str, Any] = {}
         self._declared_force_ids = set(values["force_touch_ids"])
         self._force_live: set[str] = set()
@@ -312,6 +321,8 @@ class SimNode(Node):
                 self.session.pin_reattach_factor = float(parameter.value)
             elif parameter.name == "touch_timeout_s":
                 self.session.touch_timeout_s = float(parameter.value)
+            elif parameter.name == "keyframe_period_s" and self._keyframes is not None:
+                self._keyframes.period_s = float(parameter.value)
             elif parameter.name == "rate_hz" and parameter.value != self._rate_hz:
                 self._rate_hz = float(parameter.value)
                 if self._step_timer is not None:
@@ -382,7 +393,16 @@ class SimNode(Node):
             {"step": frame.step, "model_version": frame.version, "stamp": [stamp.sec, stamp.nanosec],
              "calls": list(frame.applied)})))
         self._publish_forces(stamp)
+        self._publish_keyframe(frame)
         self.session.record_frame(start, time.perf_counter())
+
+    def _publish_keyframe(self, frame: Frame) -> None:
+        if self._keyframes is None or not self._keyframes.due(new_model=keyframes.makes_model(frame.applied)):
+            return
+        keyframe = self.session.keyframe()
+        self._keyframe_pub.publish(codecs.keyframe_to_msg(keyframes.keyframe_to_arrays(keyframe),
+                                                          model_version=keyframe.model_version, step=keyframe.step))
+        self._keyframes_published += 1
 
     def _force_publisher(self, touch_id: str) -> Any:
         publisher = self._force_pubs.get(touch_id)
@@ -420,6 +440,7 @@ class SimNode(Node):
             "threads": self._threads,
             "step_clock": self._step_clock,
             "skipped_frames": self._pacer.skipped if self._pacer is not None else 0,
+            "keyframes_published": self._keyframes_published,
             **self.session.stats(),
             "bad_input_total": self._bad.total,
             **{f"bad_input.{kind}": count for kind, count in sorted(self._bad.counts.items())},

@@ -12,6 +12,10 @@ All positions are metres in the frame of the dual model's rest particles
 from __future__ import annotations
 
 import array
+import io
+import zipfile
+import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,9 +33,10 @@ from .names import DEFAULT_FRAME_ID
 from .values import BEGIN, CLICK, END, KEEP_ALIVE, MOVE, PIN, TOUCH_KINDS, UNPIN, Stroke, TouchEvent
 
 __all__ = [
-    "MODEL_LABEL", "NewerFormatError", "NonFiniteError", "POSE_FIELDS", "POINT_STEP", "TOUCH_KINDS", "PoseFrame", "Stroke",
-    "TouchEvent",
-    "cut_from_msg", "cut_to_msg", "model_from_msg", "model_to_msg", "model_version_from_msg",
+    "KEYFRAME_LABEL", "KeyframePayload", "MODEL_LABEL", "NewerFormatError", "NonFiniteError", "POSE_FIELDS",
+    "POINT_STEP", "TOUCH_KINDS", "PoseFrame", "Stroke", "TouchEvent",
+    "cut_from_msg", "cut_to_msg", "keyframe_from_msg", "keyframe_label_from_msg", "keyframe_to_msg",
+    "model_from_msg", "model_to_msg", "model_version_from_msg",
     "pose_array_to_poses", "poses_from_msg", "poses_to_msg", "poses_to_pose_array",
     "tool_pose_from_msg", "touch_from_msg", "touch_to_msg", "wrench_from_msg", "wrench_to_msg",
 ]
@@ -144,6 +149,75 @@ def model_from_msg(msg: UInt8MultiArray) -> "DualModel":
         raise ValueError(f"dual model message: layout announces version {announced}, "
                          f"content has version {model.version}")
     return model
+
+
+# --------------------------------------------------------------------------- keyframes
+
+#: Label of the single layout dimension of a keyframe: ``"<label>:<model version>:<step>"``.
+KEYFRAME_LABEL = "palpate-keyframe"
+
+
+@dataclass(frozen=True, eq=False)
+class KeyframePayload:
+    """One ``/palpate_sim/keyframe`` message, decoded: the arrays of the sim's state at ``step``
+    of model ``model_version`` (``dual_model_sim.keyframes`` reads them)."""
+
+    model_version: int
+    step: int
+    arrays: dict[str, np.ndarray]
+
+
+def keyframe_to_msg(arrays: Mapping[str, np.ndarray], *, model_version: int, step: int) -> UInt8MultiArray:
+    """Encode named arrays (numbers only) as a keyframe ``UInt8MultiArray``.
+
+    The payload is an uncompressed ``.npz`` of ``arrays`` (``numpy.load`` reads it, no
+    pickles; zip's CRC-32 guards every array); the single layout dimension is labelled
+    ``"palpate-keyframe:<model_version>:<step>"`` with the payload size, so a reader lists
+    keyframes without parsing them and detects a truncated payload.
+    """
+    model_version = _check_version(model_version)
+    if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
+        raise ValueError(f"keyframe: step must be an integer >= 0, got {step!r}")
+    buffer = io.BytesIO()
+    np.savez(buffer, **{name: np.asarray(value) for name, value in arrays.items()})
+    payload = buffer.getbuffer()
+    msg = UInt8MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=f"{KEYFRAME_LABEL}:{model_version}:{int(step)}",
+                                          size=len(payload), stride=len(payload))]
+    msg.layout.data_offset = 0
+    msg.data = _byte_array(np.frombuffer(payload, dtype=np.uint8))
+    return msg
+
+
+def keyframe_label_from_msg(msg: UInt8MultiArray) -> tuple[int, int]:
+    """``(model_version, step)`` from a keyframe's layout label; ``ValueError`` if it has none."""
+    dims = msg.layout.dim
+    label = dims[0].label if len(dims) == 1 else ""
+    parts = label.split(":")
+    if len(parts) != 3 or parts[0] != KEYFRAME_LABEL or not (parts[1].isdigit() and parts[2].isdigit()):
+        raise ValueError(f"keyframe message: layout label {label!r} is not "
+                         f"'{KEYFRAME_LABEL}:<model version>:<step>'")
+    return _check_version(int(parts[1])), int(parts[2])
+
+
+def keyframe_from_msg(msg: UInt8MultiArray) -> KeyframePayload:
+    """Decode a keyframe message; ``ValueError`` naming the problem for a truncated or padded
+    payload, one that is not an ``.npz`` of plain arrays, or one failing its CRC."""
+    if not isinstance(msg, UInt8MultiArray):
+        raise ValueError(f"keyframe message must be std_msgs/UInt8MultiArray, got {type(msg).__name__}")
+    version, step = keyframe_label_from_msg(msg)
+    data = _bytes_view(msg.data)
+    size = int(msg.layout.dim[0].size)
+    if data.size != size:
+        raise ValueError(f"keyframe message: payload has {data.size} bytes, layout says {size} "
+                         f"(truncated or padded)")
+    try:
+        with np.load(io.BytesIO(data.tobytes()), allow_pickle=False) as archive:
+            arrays = {name: archive[name] for name in archive.files}
+    except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError, KeyError) as error:
+        raise ValueError(f"keyframe message: payload is not a readable .npz "
+                         f"({type(error).__name__}: {error})") from None
+    return KeyframePayload(version, step, arrays)
 
 
 # --------------------------------------------------------------------------- particle poses

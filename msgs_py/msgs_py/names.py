@@ -35,6 +35,9 @@ APPLIED = "~/applied"
 #: The reaction force of each active touch and pin, ``geometry_msgs/WrenchStamped`` at the
 #: pose rate, one topic per touch id: ``~/touch_force/<token>`` (see :func:`touch_force_topic`).
 TOUCH_FORCE = "~/touch_force"
+#: The sim's complete state at one step (``std_msgs/UInt8MultiArray``, an ``.npz`` payload; see
+#: docs/ros.md and ``dual_model_sim.keyframes``): what a replay starts from mid-recording.
+KEYFRAME = "~/keyframe"
 
 
 def private_service(node_name: str, service: str, namespace: str = "/") -> str:

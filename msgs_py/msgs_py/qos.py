@@ -44,3 +44,10 @@ APPLIED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 FORCE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                    reliability=ReliabilityPolicy.RELIABLE,
                    durability=DurabilityPolicy.VOLATILE)
+
+#: ``/palpate_sim/keyframe``: every keyframe matters to a recorder (reliable); a few seconds of
+#: them (one a second) stay in the history for a reader that falls behind; volatile, because a
+#: keyframe older than the reader's first applied record is of no use to it.
+KEYFRAME = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=4,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)

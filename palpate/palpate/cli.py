@@ -2,13 +2,13 @@
 
     palpate build INPUT -o MODEL.npz [--labels 205] [--particles 2100] ...
     palpate build phantom -o MODEL.npz [--phantom-scale 1.0]
-    palpate info MODEL.npz | RECORDING.mcap
+    palpate info MODEL.npz | RECORDING.mcap | BAG_FOLDER
     palpate export MODEL.npz -o SURFACE.stl|.ply|.glb|.obj
     palpate cut MODEL.npz --stroke STROKE.json -o CUT.npz
     palpate up [--input FILE --labels ...]
     palpate demo [--input FILE --labels ...] [--save demo.rrd] [--device]
     palpate record OUT.mcap [--duration S]
-    palpate replay IN.mcap [--rrd OUT.rrd | --publish]
+    palpate replay IN.mcap [--from SECONDS | --from-step N] [--rrd OUT.rrd | --publish]
     palpate device [--ros-args ...]
     palpate warm
 """
@@ -86,7 +86,7 @@ def _parser() -> argparse.ArgumentParser:
     build.set_defaults(handler=_build)
 
     info = commands.add_parser("info", help="describe a dual-model file (.npz) or a recording (.mcap)")
-    info.add_argument("model", help="MODEL.npz or RECORDING.mcap")
+    info.add_argument("model", help="MODEL.npz, RECORDING.mcap or a rosbag2 bag folder")
     info.add_argument("--json", action="store_true", help="print machine-readable JSON")
     info.set_defaults(handler=_info)
 
@@ -232,7 +232,7 @@ def _ordered_stages(stages: dict) -> dict:
 
 
 def _info(args: argparse.Namespace) -> int:
-    if Path(args.model).suffix.lower() == ".mcap":
+    if Path(args.model).suffix.lower() == ".mcap" or Path(args.model).is_dir():  # a bag folder too
         from .replay import info
 
         print(info(args.model))

@@ -11,6 +11,12 @@ publish time = the publisher's source time.
 Chunks are small (256 KiB, ~4 pose frames of the phantom), so a recorder killed with
 SIGKILL loses at most the chunk it was filling: :func:`read_messages` reads a truncated
 file up to its last complete chunk.
+
+A recording is one ``.mcap`` file or a rosbag2 bag folder (what ``ros2 bag record -s mcap
+-o NAME`` writes: ``NAME/metadata.yaml`` and ``NAME/NAME_0.mcap``, more files when split):
+the readers take either, the folder's files in the order its metadata lists them.
+Indexed files are read through their summary: a time range or a few topics read only the
+chunks that hold them (seeking in a long recording, :mod:`palpate.seek`).
 """
 
 from __future__ import annotations
@@ -25,12 +31,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+import yaml
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
 __all__ = ["CHUNK_SIZE", "Message", "RecordingInfo", "McapWriter", "message_definition", "read_info",
-           "read_messages"]
+           "read_messages", "recording_files"]
 
 #: Chunk size of the writer: what a SIGKILL can lose at most.
 CHUNK_SIZE = 256 * 1024
@@ -165,37 +172,88 @@ class Message:
     publish_time: int
 
 
-def read_messages(path: str | os.PathLike, *, topics: set[str] | None = None,
-                  report: dict[str, Any] | None = None) -> Iterator[Message]:
-    """The messages of a recording in log-time order.
-
-    A complete file is read through its index; a truncated one (a killed recorder) is
-    streamed up to its last complete chunk and ``report["truncated"]`` is set.  Raises
-    ``ValueError`` for a missing file or one that is not MCAP.
-    """
+def recording_files(path: str | os.PathLike) -> list[Path]:
+    """The MCAP files of a recording: ``path`` itself, or the files of a rosbag2 bag folder
+    (in ``metadata.yaml``'s order, else by name); ``ValueError`` if there are none."""
     path = Path(path)
-    if not path.is_file():
+    if path.is_file():
+        return [path]
+    if not path.is_dir():
         raise ValueError(f"recording {path} does not exist or is not a regular file")
+    files: list[Path] = []
+    metadata = path / "metadata.yaml"
+    if metadata.is_file():
+        try:
+            document = yaml.safe_load(metadata.read_text(encoding="utf-8")) or {}
+            names = document["rosbag2_bagfile_information"]["relative_file_paths"]
+        except (yaml.YAMLError, OSError, KeyError, TypeError) as error:
+            raise ValueError(f"recording folder {path}: metadata.yaml is not rosbag2's "
+                             f"({type(error).__name__}: {error})") from None
+        files = [path / str(name) for name in names or ()]
+        missing = [str(f) for f in files if not f.is_file()]
+        if missing:
+            raise ValueError(f"recording folder {path}: metadata.yaml lists missing files {missing}")
+    else:
+        files = sorted(path.glob("*.mcap"))
+    if not files:
+        raise ValueError(f"recording folder {path} holds no .mcap file")
+    return files
+
+
+def read_messages(path: str | os.PathLike, *, topics: set[str] | None = None,
+                  report: dict[str, Any] | None = None, starting_at: int | None = None,
+                  ending_before: int | None = None) -> Iterator[Message]:
+    """The messages of a recording (a file or a bag folder) in log-time order, optionally only
+    those logged in ``[starting_at, ending_before)`` (ns).
+
+    A complete file is read through its index (only the chunks that can hold the topics and
+    times asked for); a truncated one (a killed recorder) is streamed up to its last complete
+    chunk and ``report["truncated"]`` is set.  Raises ``ValueError`` for a missing file or one
+    that is not MCAP.
+    """
     report = {} if report is None else report
+    report["truncated"] = False
+    for file in recording_files(path):
+        part: dict[str, Any] = {}
+        yield from _read_file(file, topics, part, starting_at, ending_before)
+        report["truncated"] = report["truncated"] or part["truncated"]
+
+
+def _read_file(path: Path, topics: set[str] | None, report: dict[str, Any], starting_at: int | None,
+               ending_before: int | None) -> Iterator[Message]:
     if not _starts_like_mcap(path):
         raise ValueError(f"recording {path} is not an MCAP file (no MCAP magic at its start)")
     with open(path, "rb") as stream:
-        try:
-            summary = make_reader(stream).get_summary()
-        except (McapError, EOFError, ValueError, KeyError, OSError, struct.error):
-            summary = None  # no footer: the writer was killed, or the file was cut short
+        summary = _summary(stream)
         report["truncated"] = summary is None
         stream.seek(0)
         if summary is None:
-            yield from _stream_messages(stream, topics)
+            for message in _stream_messages(stream, topics):
+                if (starting_at is None or message.log_time >= starting_at) and (
+                        ending_before is None or message.log_time < ending_before):
+                    yield message
             return
         reader = make_reader(stream)
         try:
             for schema, channel, message in reader.iter_messages(
-                    topics=sorted(topics) if topics else None, log_time_order=True):
-                yield Message(channel.topic, schema.name, message.data, message.log_time, message.publish_time)
+                    topics=sorted(topics) if topics else None, log_time_order=True,
+                    starting_at=starting_at, ending_before=ending_before):
+                yield Message(channel.topic, _type_name(schema), message.data, message.log_time,
+                              message.publish_time)
         except (McapError, EOFError, ValueError, KeyError, struct.error) as error:
             raise ValueError(f"recording {path} is corrupt: {type(error).__name__}: {error}") from None
+
+
+def _summary(stream: IO[bytes]) -> Any:
+    """The file's summary section, or None (no footer: the writer was killed, or the file was cut short)."""
+    try:
+        return make_reader(stream).get_summary()
+    except (McapError, EOFError, ValueError, KeyError, OSError, struct.error):
+        return None
+
+
+def _type_name(schema: Any) -> str:
+    return schema.name if schema is not None else ""
 
 
 def _starts_like_mcap(path: Path) -> bool:
@@ -210,7 +268,8 @@ def _stream_messages(stream: IO[bytes], topics: set[str] | None) -> Iterator[Mes
         # In file order: sorting by log time would read to the end first, and the end is broken.
         for schema, channel, message in reader.iter_messages(log_time_order=False):
             if topics is None or channel.topic in topics:
-                yield Message(channel.topic, schema.name, message.data, message.log_time, message.publish_time)
+                yield Message(channel.topic, _type_name(schema), message.data, message.log_time,
+                              message.publish_time)
     except (McapError, EOFError, ValueError, KeyError, OSError, struct.error):
         return  # the broken-off tail: everything before it has been read
 
@@ -231,16 +290,39 @@ class RecordingInfo:
 
 
 def read_info(path: str | os.PathLike) -> RecordingInfo:
-    """Topics with their types and message counts, and the time span, of a recording."""
-    report: dict[str, Any] = {}
+    """Topics with their types and message counts, and the time span, of a recording.
+
+    An indexed file answers from its summary's statistics without reading a message; a
+    truncated one (or one without statistics) is read through.
+    """
+    report: dict[str, Any] = {"truncated": False}
     counts: Counter[str] = Counter()
     types: dict[str, str] = {}
     start = end = None
-    for message in read_messages(path, report=report):
-        counts[message.topic] += 1
-        types[message.topic] = message.type_name
-        start = message.log_time if start is None else min(start, message.log_time)
-        end = message.log_time if end is None else max(end, message.log_time)
+    for file in recording_files(path):
+        statistics = None
+        if not _starts_like_mcap(file):
+            raise ValueError(f"recording {file} is not an MCAP file (no MCAP magic at its start)")
+        with open(file, "rb") as stream:
+            summary = _summary(stream)
+        if summary is not None and summary.statistics is not None:
+            statistics = summary.statistics
+        if statistics is None:
+            part: dict[str, Any] = {}
+            for message in _read_file(file, None, part, None, None):
+                counts[message.topic] += 1
+                types[message.topic] = message.type_name
+                start = message.log_time if start is None else min(start, message.log_time)
+                end = message.log_time if end is None else max(end, message.log_time)
+            report["truncated"] = report["truncated"] or part["truncated"]
+            continue
+        for channel_id, count in statistics.channel_message_counts.items():
+            channel = summary.channels[channel_id]
+            counts[channel.topic] += count
+            types[channel.topic] = _type_name(summary.schemas.get(channel.schema_id))
+        if statistics.message_count:
+            start = statistics.message_start_time if start is None else min(start, statistics.message_start_time)
+            end = statistics.message_end_time if end is None else max(end, statistics.message_end_time)
     return RecordingInfo(str(path), bool(report["truncated"]),
-                         {topic: (types[topic], counts[topic]) for topic in sorted(counts)},
+                         {topic: (types[topic], counts[topic]) for topic in sorted(counts) if counts[topic]},
                          start or 0, end or 0)
