@@ -33,7 +33,9 @@ import numpy as np
 from .camera import Camera
 from msgs_py.values import BEGIN, END, MOVE, Stroke, TouchEvent
 
+from . import protocol
 from .mapping import TouchMapper
+from .page_views import PageViews
 from .script import Script, ScriptPlayer
 from .skin import make_skinner
 
@@ -43,6 +45,7 @@ _CLIENT_ID = re.compile(r"c(\d+)")
 
 class PageSink(Protocol):
     def send_model(self, model) -> None: ...
+    def send_to(self, client_id: str, frame: bytes) -> None: ...
     def send_poses(self, version: int, positions: np.ndarray, orientations: np.ndarray) -> None: ...
     def send_status(self, status: dict) -> None: ...
 
@@ -145,6 +148,7 @@ class BridgeCore:
                                   backend=backend, pick_backend="numba" if backend == "auto" else backend)
         self.view = view
         self.page = page
+        self.views = PageViews(send_to=self._send_to_page)
         self.rerun_every = rerun_every
         self.stats = BridgeStats()
         self._emit_touch = emit_touch
@@ -172,6 +176,7 @@ class BridgeCore:
             if old is not None and old.version == model.version:
                 return
             self.mapper.set_model(model, end_touches=True)
+            self.views.set_model(model)
             if self.view is not None:
                 self.view.set_model(model)
             if self.page is not None:
@@ -260,6 +265,8 @@ class BridgeCore:
         except (ValueError, KeyError, TypeError) as error:
             self.stats.page_errors += 1
             self.stats.last_error = f"page {client_id}: {error}"
+            if isinstance(error, protocol.MessageRefused):
+                raise  # the server answers the page with the reason
 
     def _page_message(self, client_id: str, message: dict) -> None:
         kind = message.get("type")
@@ -282,7 +289,12 @@ class BridgeCore:
                     self._emit(self.mapper.end(touch_id))
                     if touch_id in self.mapper.touches:
                         raise ValueError(f"touch {touch_id!r} is pinned; unpin it before reusing its id")
-                event = self.mapper.begin(touch_id, camera, pixel)
+                skip = self.views.hit_filter(client_id)
+                if skip is None:
+                    event = self.mapper.begin(touch_id, camera, pixel)
+                else:  # what the page clips away or hides cannot be grabbed
+                    point = self.views.pick(self.mapper, camera, pixel, skip)
+                    event = None if point is None else self.mapper.begin_at(touch_id, point)
                 if event is None:
                     self.stats.page_misses += 1
                 self._emit(event)
@@ -295,6 +307,8 @@ class BridgeCore:
         elif kind == "clear_pins":
             for event in self.mapper.unpin_all():
                 self._emit(event)
+        elif kind == "view":
+            self.views.set_view(client_id, message)
         elif kind == "cut":
             stroke = self.mapper.cut(Camera.from_dict(message["camera"]), np.asarray(message["points"]))
             if stroke is None:
@@ -306,6 +320,7 @@ class BridgeCore:
 
     def on_page_disconnect(self, client_id: str) -> list[TouchEvent]:
         """A page went away: end its held touches (pins stay)."""
+        self.views.forget(client_id)
         events = self.mapper.end_all(prefix=page_prefix(client_id))
         for event in events:
             self._emit(event)
@@ -370,6 +385,14 @@ class BridgeCore:
         for event in events:
             self._emit(event)
         return events
+
+    def _send_to_page(self, client_id: str, frame: bytes) -> None:
+        if self.page is not None:
+            self.page.send_to(client_id, frame)
+
+    def close(self) -> None:
+        """Stop the caps' worker thread (the bridge's other parts have no threads of their own)."""
+        self.views.close()
 
     def end_all(self) -> None:
         """Lift every held touch and release every pin (shutdown)."""

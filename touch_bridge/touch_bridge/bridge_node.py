@@ -465,6 +465,7 @@ class BridgeNode(Node):
         if self.server is not None:
             self.server.stop()  # each page's held touches end (on_page_disconnect)
             self.server = None
+        self.core.close()
         if self.context.ok():
             try:
                 self.core.end_held()  # scripts and viewer clicks

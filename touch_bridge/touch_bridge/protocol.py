@@ -8,6 +8,12 @@ Page -> bridge (text frames, UTF-8 JSON objects, one message per frame)::
     {"type": "pin", "id": str}        {"type": "unpin", "id": str}
     {"type": "clear_pins"}
     {"type": "cut", "points": [[x, y], ...], "camera": {...}}
+    {"type": "view", "clip": [[nx, ny, nz, c], ...], "hidden": [label, ...]}
+
+``view`` says what the page shows, so that a touch cannot grab what it does not: up to
+``MAX_CLIP_PLANES`` clip planes of the model's *rest* frame (kept where ``n . x + c >= 0``;
+``n`` is normalised on parsing) and the labels of the hidden structures.  The bridge keeps
+the latest per page, uses it for that page's touches and answers with the caps (below).
 
 ``x``, ``y`` and ``camera`` are required for ``down`` and ``move`` and optional
 for ``up`` and ``cancel``.  :func:`parse_client_message` checks all of it and
@@ -38,6 +44,32 @@ bone per particle, bones siblings)::
             u8  V*4   vertex colours RGBA: the vertex's structure colour (format 2); alpha 0
                       everywhere when the model has no structure labels
 
+Structures frame (after each model frame; the page draws one mesh per structure)::
+
+    0       4         magic b"PLPS"
+    4       u32       frame format (1)
+    8       u32       model version
+    12      u32       F faces
+    16      u32       J bytes of the structure table
+    20      u8  J     the table, UTF-8 JSON ``[{"label", "name", "color": [r, g, b]}, ...]``,
+                      padded with spaces to 4 bytes
+            u16 F     each face's row of the table (``structures.face_structures``), padded
+
+Cap frame (to one page, after its ``view``: the cross-section of each clip plane,
+``caps.cross_section``)::
+
+    0       4         magic b"PLPC"
+    4       u32       frame format (1)
+    8       u32       model version
+    12      u32       K caps, then per cap:
+            u32 x5    plane index, cells along u, cells along v, C corners, N cells
+            f32 x9    grid origin, one cell's u edge, one cell's v edge (rest frame, metres)
+            u16 C*2   corner (i, j) in cells: at origin + i * u + j * v
+            u16 C*4   skin indices (particles)
+            u8  C*4   skin weights, /255, rows sum to 255
+            u32 N     cells (j * cells_u + i)
+            u16 N     each cell's row of the structure table, padded to 4 bytes
+
 Pose frame (every simulation frame; latest only)::
 
     0       4         magic b"PLPP"
@@ -61,12 +93,16 @@ from typing import Any
 import numpy as np
 
 from .skin import top_k_weights
-from .structures import structure_colours
+from .structures import face_structures, structure_colours, structure_table
 
 MODEL_MAGIC = b"PLPM"
 POSE_MAGIC = b"PLPP"
+STRUCTURES_MAGIC = b"PLPS"
+CAP_MAGIC = b"PLPC"
 FRAME_FORMAT = 2
 SKIN_K = 4
+MAX_CLIP_PLANES = 3
+MAX_HIDDEN = 1024
 
 MAX_MESSAGE_BYTES = 65536
 MAX_CUT_POINTS = 4096
@@ -75,11 +111,19 @@ MAX_VIEWPORT_PX = 16384.0
 MAX_PIXEL = 1.0e5
 
 TOUCH_PHASES = ("down", "move", "up", "cancel")
-MESSAGE_TYPES = ("hello", "touch", "pin", "unpin", "clear_pins", "cut")
+MESSAGE_TYPES = ("hello", "touch", "pin", "unpin", "clear_pins", "cut", "view")
 
 _ID_PATTERN = re.compile(r"[A-Za-z0-9_.:\-]+")
 _MODEL_HEADER = struct.Struct("<4s7I")
 _POSE_HEADER = struct.Struct("<4s3Id")
+_STRUCTURES_HEADER = struct.Struct("<4s4I")
+_CAP_HEADER = struct.Struct("<4s3I")
+_CAP_SECTION = struct.Struct("<5I9f")
+
+
+class MessageRefused(ValueError):
+    """A well-formed message the bridge refuses for what it says (e.g. an unknown structure):
+    the server answers it with an ``error`` frame, as it does a malformed one."""
 
 
 def _refuse_constant(name: str) -> Any:
@@ -201,6 +245,8 @@ def parse_client_message(text: str | bytes) -> dict:
         return out
     if kind in ("pin", "unpin"):
         return {"type": kind, "id": _touch_id(message)}
+    if kind == "view":
+        return _view(message)
     if kind == "clear_pins":
         return {"type": "clear_pins"}
     if kind == "hello":
@@ -224,6 +270,109 @@ def parse_client_message(text: str | bytes) -> dict:
     if "camera" not in message:
         raise ValueError("message: missing field 'camera'")
     return {"type": "cut", "points": pixels, "camera": _camera(message["camera"])}
+
+
+def _view(message: dict) -> dict:
+    clip = message.get("clip", [])
+    if not isinstance(clip, list) or len(clip) > MAX_CLIP_PLANES:
+        raise ValueError(f"message: view 'clip' must be a list of at most {MAX_CLIP_PLANES} planes")
+    planes = []
+    for index, plane in enumerate(clip):
+        values = _vector(plane, 4, f"clip[{index}]")
+        length = math.sqrt(sum(c * c for c in values[:3]))
+        if length < 1e-9:
+            raise ValueError(f"message: clip[{index}] has a zero normal")
+        if abs(values[3]) / length > 1e3:
+            raise ValueError(f"message: clip[{index}] lies {values[3] / length:g} m from the origin")
+        planes.append([c / length for c in values])
+    hidden = message.get("hidden", [])
+    if not isinstance(hidden, list) or len(hidden) > MAX_HIDDEN:
+        raise ValueError(f"message: view 'hidden' must be a list of at most {MAX_HIDDEN} labels")
+    labels = []
+    for index, label in enumerate(hidden):
+        if isinstance(label, bool) or not isinstance(label, int) or not -2 ** 31 <= label < 2 ** 31:
+            raise ValueError(f"message: hidden[{index}] must be an integer label, got {label!r}")
+        labels.append(label)
+    return {"type": "view", "clip": planes, "hidden": sorted(set(labels))}
+
+
+def _pad(data: bytes, fill: bytes = b"\0") -> bytes:
+    return data + fill * (-len(data) % 4)
+
+
+def encode_structures_frame(model) -> bytes:
+    """The binary structures frame of ``model`` (layout in the module docstring)."""
+    table = _pad(json.dumps(structure_table(model), separators=(",", ":")).encode("utf-8"), b" ")
+    faces = face_structures(model).astype("<u2")
+    header = _STRUCTURES_HEADER.pack(STRUCTURES_MAGIC, 1, int(model.version), faces.shape[0], len(table))
+    return b"".join([header, table, _pad(faces.tobytes())])
+
+
+def decode_structures_frame(frame: bytes) -> dict:
+    """Inverse of :func:`encode_structures_frame`: ``{"version", "structures", "faces" (F,) uint16}``."""
+    frame = bytes(frame)
+    if len(frame) < _STRUCTURES_HEADER.size:
+        raise ValueError("structures frame: shorter than its header")
+    magic, fmt, version, n_faces, table_bytes = _STRUCTURES_HEADER.unpack_from(frame)
+    if magic != STRUCTURES_MAGIC or fmt != 1:
+        raise ValueError(f"structures frame: bad magic/format {magic!r}/{fmt}")
+    offset = _STRUCTURES_HEADER.size
+    if len(frame) != offset + table_bytes + n_faces * 2 + (-(n_faces * 2) % 4):
+        raise ValueError("structures frame: its size does not match its header")
+    table = json.loads(frame[offset:offset + table_bytes].decode("utf-8"))
+    faces = np.frombuffer(frame, dtype="<u2", count=n_faces, offset=offset + table_bytes)
+    return {"version": version, "structures": table, "faces": faces}
+
+
+def encode_cap_frame(version: int, caps: list[tuple[int, Any]]) -> bytes:
+    """The binary cap frame: ``caps`` is ``[(plane index, caps.CapSection), ...]``."""
+    parts = [_CAP_HEADER.pack(CAP_MAGIC, 1, int(version), len(caps))]
+    for index, cap in caps:
+        weights = np.rint(np.asarray(cap.skin_weight, dtype=np.float64) * 255.0)
+        if len(weights):  # rounding may leave a row at 254 or 256: the largest weight takes it
+            rows = np.arange(len(weights))
+            weights[rows, weights.argmax(axis=1)] += 255.0 - weights.sum(axis=1)
+        parts += [_CAP_SECTION.pack(int(index), int(cap.cells_u), int(cap.cells_v), len(cap.corners),
+                                    len(cap.cells), *map(float, cap.origin), *map(float, cap.axis_u),
+                                    *map(float, cap.axis_v)),
+                  np.ascontiguousarray(cap.corners, dtype="<u2").tobytes(),
+                  np.ascontiguousarray(cap.skin_index, dtype="<u2").tobytes(),
+                  weights.astype(np.uint8).tobytes(),
+                  np.ascontiguousarray(cap.cells, dtype="<u4").tobytes(),
+                  _pad(np.ascontiguousarray(cap.cell_structure, dtype="<u2").tobytes())]
+    return b"".join(parts)
+
+
+def decode_cap_frame(frame: bytes) -> dict:
+    """Inverse of :func:`encode_cap_frame`: ``{"version", "caps": [{"plane", "cells_u", "cells_v",
+    "origin", "axis_u", "axis_v", "corners", "skin_index", "skin_weight" (uint8), "cells",
+    "cell_structure"}, ...]}``."""
+    frame = bytes(frame)
+    if len(frame) < _CAP_HEADER.size:
+        raise ValueError("cap frame: shorter than its header")
+    magic, fmt, version, count = _CAP_HEADER.unpack_from(frame)
+    if magic != CAP_MAGIC or fmt != 1:
+        raise ValueError(f"cap frame: bad magic/format {magic!r}/{fmt}")
+    offset, caps = _CAP_HEADER.size, []
+    for _ in range(count):
+        if offset + _CAP_SECTION.size > len(frame):
+            raise ValueError("cap frame: truncated")
+        plane, cells_u, cells_v, n_corners, n_cells, *axes = _CAP_SECTION.unpack_from(frame, offset)
+        offset += _CAP_SECTION.size
+        cap: dict = {"plane": plane, "cells_u": cells_u, "cells_v": cells_v,
+                     "origin": np.array(axes[:3]), "axis_u": np.array(axes[3:6]), "axis_v": np.array(axes[6:])}
+        for name, dtype, shape in (("corners", "<u2", (n_corners, 2)), ("skin_index", "<u2", (n_corners, 4)),
+                                   ("skin_weight", "u1", (n_corners, 4)), ("cells", "<u4", (n_cells,)),
+                                   ("cell_structure", "<u2", (n_cells,))):
+            size = int(np.prod(shape)) * np.dtype(dtype).itemsize
+            if offset + size > len(frame):
+                raise ValueError(f"cap frame: truncated in {name}")
+            cap[name] = np.frombuffer(frame, dtype=dtype, count=int(np.prod(shape)), offset=offset).reshape(shape)
+            offset += size + (-size % 4 if name == "cell_structure" else 0)
+        caps.append(cap)
+    if offset != len(frame):
+        raise ValueError(f"cap frame: {len(frame) - offset} trailing bytes")
+    return {"version": version, "caps": caps}
 
 
 def encode_model_frame(model, *, k: int = SKIN_K) -> bytes:

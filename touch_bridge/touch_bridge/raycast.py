@@ -4,12 +4,18 @@ Two backends: Embree through ``trimesh.ray.ray_pyembree`` (a BVH, built per
 mesh pose; the default where ``embreex`` imports) and a brute-force numba
 Möller–Trumbore kernel (no build cost, linear in triangles per ray) that
 serves where Embree is missing and as the cross-check in the tests.
+
+A cast can skip what the page does not show (:class:`HitFilter`): triangles of hidden
+structures, and hits whose *rest* (material) position lies on the clipped side of a clip
+plane -- the page clips in the rest frame, so a clip follows the heart as it deforms, and
+a ray through the opening reaches what lies behind it.  Filtered casts run on the numba
+kernel (Embree returns only the first hit).
 """
 
 from __future__ import annotations
 
 import importlib.util
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit, prange
@@ -32,6 +38,33 @@ def _embree_intersector(vertices: np.ndarray, faces: np.ndarray):
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
     return RayMeshIntersector(trimesh.Trimesh(vertices, faces, process=False, validate=False))
+
+
+@dataclass(frozen=True)
+class HitFilter:
+    """What a cast skips.
+
+    Attributes
+    ----------
+    keep_faces : (F,) bool or None
+        Triangles that may be hit (None: all).
+    rest_vertices : (V, 3) float or None
+        The rest positions of the vertices: where the clip planes are tested.
+    planes : (K, 4) float
+        Clip planes ``(nx, ny, nz, c)`` of the rest frame: a hit is kept where
+        ``n . x_rest + c >= 0`` for every plane.  K = 0: none.
+    """
+
+    keep_faces: np.ndarray | None = None
+    rest_vertices: np.ndarray | None = None
+    planes: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+
+    @property
+    def active(self) -> bool:
+        return self.keep_faces is not None or len(self.planes) > 0
+
+
+_NO_PLANES = np.zeros((0, 4))
 
 
 @dataclass(frozen=True)
@@ -101,11 +134,13 @@ class MeshRaycaster:
         if self.backend == "embree":
             self._embree = _embree_intersector(self.vertices, self.faces)
 
-    def cast(self, origins: np.ndarray, directions: np.ndarray) -> RayHits:
-        """First hits of rays ``origins + t * directions``, t > 0 (see :class:`RayHits`)."""
+    def cast(self, origins: np.ndarray, directions: np.ndarray, *, skip: HitFilter | None = None) -> RayHits:
+        """First hits of rays ``origins + t * directions``, t > 0 (see :class:`RayHits`);
+        with ``skip``, the first hit that :class:`HitFilter` keeps."""
         _, _, origins, directions = _validate(self.vertices, self.faces, origins, directions)
         n = origins.shape[0]
-        if self._embree is not None and n:
+        keep, rest, planes = self._filter_arrays(skip)
+        if self._embree is not None and n and keep is None:
             triangles = np.asarray(self._embree.intersects_first(origins, directions), dtype=np.int64)
             distances = np.full(n, np.inf)
             hit = triangles >= 0
@@ -123,15 +158,36 @@ class MeshRaycaster:
                 triangles[bad] = -1
                 distances[bad] = np.inf
         else:
-            distances, triangles = _first_hits(self.vertices, self.faces, origins, directions)
+            faces = self.faces.shape[0]
+            distances, triangles = _first_hits(self.vertices, self.faces, origins, directions,
+                                               np.ones(faces, np.bool_) if keep is None else keep,
+                                               self.vertices if rest is None else rest, planes)
             hit = triangles >= 0
         points = np.full((n, 3), np.nan)
         points[hit] = origins[hit] + directions[hit] * distances[hit, None]
         return RayHits(hit, points, triangles, distances)
 
+    def _filter_arrays(self, skip: HitFilter | None):
+        """(keep (F,) bool, rest (V, 3), planes (K, 4)) for the kernel; keep None: no filter."""
+        if skip is None or not skip.active:
+            return None, None, _NO_PLANES
+        faces = self.faces.shape[0]
+        keep = np.ones(faces, np.bool_) if skip.keep_faces is None else \
+            np.ascontiguousarray(skip.keep_faces, dtype=np.bool_)
+        if keep.shape != (faces,):
+            raise ValueError(f"cast_rays: keep_faces must be ({faces},), got {keep.shape}")
+        planes = np.ascontiguousarray(np.asarray(skip.planes, dtype=np.float64).reshape(-1, 4))
+        if not np.all(np.isfinite(planes)):
+            raise ValueError("cast_rays: clip planes must be finite")
+        rest = self.vertices if skip.rest_vertices is None else \
+            np.ascontiguousarray(skip.rest_vertices, dtype=np.float64)
+        if rest.shape != self.vertices.shape:
+            raise ValueError(f"cast_rays: rest_vertices must be {self.vertices.shape}, got {rest.shape}")
+        return keep, rest, planes
+
 
 def cast_rays(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray, directions: np.ndarray, *,
-              backend: str = "auto") -> RayHits:
+              backend: str = "auto", skip: HitFilter | None = None) -> RayHits:
     """First intersection of each ray with a triangle mesh.
 
     Parameters
@@ -141,16 +197,18 @@ def cast_rays(vertices: np.ndarray, faces: np.ndarray, origins: np.ndarray, dire
     origins, directions : (N, 3) float
         Ray origins and (not necessarily unit) directions.
     backend : {"auto", "embree", "numba"}
+    skip : HitFilter, optional
+        Hidden triangles and clip planes the hit must respect.
 
     Returns
     -------
     RayHits
     """
-    return MeshRaycaster(vertices, faces, backend=backend).cast(origins, directions)
+    return MeshRaycaster(vertices, faces, backend=backend).cast(origins, directions, skip=skip)
 
 
 @njit(cache=True, parallel=True)
-def _first_hits(vertices, faces, origins, directions):
+def _first_hits(vertices, faces, origins, directions, keep, rest, planes):
     n = origins.shape[0]
     distances = np.full(n, np.inf)
     triangles = np.full(n, -1, dtype=np.int64)
@@ -160,6 +218,8 @@ def _first_hits(vertices, faces, origins, directions):
         best = np.inf
         best_tri = -1
         for f in range(faces.shape[0]):
+            if not keep[f]:
+                continue
             a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
             e1x = vertices[b, 0] - vertices[a, 0]
             e1y = vertices[b, 1] - vertices[a, 1]
@@ -185,9 +245,23 @@ def _first_hits(vertices, faces, origins, directions):
             if v < 0.0 or u + v > 1.0:
                 continue
             t = (e2x * qx + e2y * qy + e2z * qz) * inv
-            if t > 0.0 and t < best:
+            if t > 0.0 and t < best and _kept(rest, a, b, c, u, v, planes):
                 best = t
                 best_tri = f
         distances[r] = best
         triangles[r] = best_tri
     return distances, triangles
+
+
+@njit(cache=True, inline="always")
+def _kept(rest, a, b, c, u, v, planes):
+    """Whether the rest position at barycentric (u, v) of triangle (a, b, c) is on the kept side
+    of every clip plane."""
+    w = 1.0 - u - v
+    for k in range(planes.shape[0]):
+        side = planes[k, 3]
+        for axis in range(3):
+            side += planes[k, axis] * (w * rest[a, axis] + u * rest[b, axis] + v * rest[c, axis])
+        if side < 0.0:
+            return False
+    return True

@@ -50,7 +50,8 @@ WEB_ROOT = Path(__file__).resolve().parent / "web"
 
 _CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                   ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml", ".png": "image/png"}
-_PAGE_FILES = ("index.html", "app.js", "style.css")
+_PAGE_FILES = ("index.html", "app.js", "style.css", "surface.js", "structures.js", "clip.js", "measure.js",
+               "slices.js", "xr.js")
 _THREE_DIR = "node_modules/three/build"
 _THREE_FILES = ("three.module.js", "three.core.js")
 _IMPORTMAP = re.compile(r"<script type=\"importmap\">(.*?)</script>", re.S)
@@ -106,6 +107,7 @@ class _Client:
         self.wake = asyncio.Event()
         self.model: bytes | None = None
         self.pose: bytes | None = None
+        self.frames: dict[bytes, bytes] = {}  # this client's own binary frames, latest per magic
         self.texts: deque[str] = deque(maxlen=64)
         self.rate = rate
         self.tokens = 2.0 * rate
@@ -189,9 +191,12 @@ class TouchServer:
         self._clients: dict[str, _Client] = {}
         self._ids = itertools.count(1)
         self._serial = 0
-        self._model_frame: bytes | None = None
+        self._model_frames: tuple[bytes, bytes] | None = None  # model frame, structures frame
         self._pose_frame: bytes | None = None
         self._status_text: str | None = None
+        self._image_text: str | None = None
+        self._image: tuple[str, bytes] | None = None  # (path, body) of the served image volume
+        self._image_serial = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._stop_event: asyncio.Event | None = None
@@ -263,11 +268,28 @@ class TouchServer:
     # -- sending (any thread) --------------------------------------------------------------------
 
     def send_model(self, model) -> None:
-        """Send the model to every client now and to every client that connects later."""
-        frame = protocol.encode_model_frame(model)
-        self._model_frame = frame
+        """Send the model (its model frame, then its structures frame) to every client now and
+        to every client that connects later."""
+        frames = (protocol.encode_model_frame(model), protocol.encode_structures_frame(model))
+        self._model_frames = frames
         self._pose_frame = None  # poses of the old model are meaningless now
-        self._call(self._fan_model, frame)
+        self._call(self._fan_model, frames)
+
+    def send_to(self, client_id: str, frame: bytes) -> None:
+        """Send a binary frame to one client; a frame with the same magic not yet sent is
+        replaced (latest only, like poses)."""
+        self._call(self._queue_frame, client_id, bytes(frame))
+
+    def set_image(self, body: bytes, meta: dict) -> str:
+        """Serve an image volume over HTTP and tell every client (now and later) with an
+        ``image`` text frame (``meta`` plus its ``url``); returns the path it is served at."""
+        self._image_serial += 1
+        path = f"/image/{self._image_serial}"
+        self._image = (path, bytes(body))
+        text = protocol.encode_text("image", url=path, bytes=len(body), **meta)
+        self._image_text = text
+        self._call(self._fan_text, text)
+        return path
 
     def send_poses(self, version: int, positions: np.ndarray, orientations: np.ndarray) -> None:
         """Send particle poses; each client gets only the latest (never blocks, never queues)."""
@@ -295,10 +317,25 @@ class TouchServer:
             except RuntimeError:  # loop closed between the check and the call
                 pass
 
-    def _fan_model(self, frame: bytes) -> None:
+    def _fan_model(self, frames: tuple[bytes, bytes]) -> None:
         for client in list(self._clients.values()):
-            client.model = frame
-            client.pose = None
+            self._give_model(client, frames)
+            client.wake.set()
+
+    @staticmethod
+    def _give_model(client: _Client, frames: tuple[bytes, bytes] | None) -> None:
+        client.frames.clear()  # caps of the old model
+        client.pose = None
+        if frames is None:
+            client.model = None
+            return
+        client.model = frames[0]
+        client.frames[frames[1][:4]] = frames[1]
+
+    def _queue_frame(self, client_id: str, frame: bytes) -> None:
+        client = self._clients.get(client_id)
+        if client is not None:
+            client.frames[frame[:4]] = frame
             client.wake.set()
 
     def _fan_pose(self, frame: bytes) -> None:
@@ -445,6 +482,9 @@ class TouchServer:
         if ".." in decoded.split("/") or "\\" in decoded or "\0" in decoded or "//" in path:
             return self._refuse(403, "path traversal refused", websocket=False)
         entry = self._files.get(path)
+        image = self._image
+        if entry is None and image is not None and path == image[0]:
+            entry = (image[1], "application/octet-stream")
         if entry is None:
             return self._refuse(404, "not found", websocket=False)
         body, content_type = entry
@@ -480,7 +520,9 @@ class TouchServer:
                     "max_messages_per_s": self.max_messages_per_s}))
         if self._status_text is not None:
             client.texts.append(self._status_text)
-        client.model = self._model_frame
+        if self._image_text is not None:
+            client.texts.append(self._image_text)
+        self._give_model(client, self._model_frames)
         client.pose = self._pose_frame
         client.wake.set()
         sender = asyncio.create_task(self._send_loop(client))
@@ -509,20 +551,26 @@ class TouchServer:
         try:
             message = protocol.parse_client_message(raw)
         except ValueError as error:
-            self.stats["messages_refused"] += 1
-            self._log.warning("bad", "touch server: bad message from %s: %s", client.id, error)
-            if client.error_tokens >= 1.0:
-                client.error_tokens -= 1.0
-                client.texts.append(protocol.encode_text("error", reason=str(error)))
-                client.wake.set()
+            self._refuse_message(client, error)
             return
         self.stats["messages"] += 1
         if self.on_message is not None:
             try:
                 self.on_message(client.id, message)
+            except protocol.MessageRefused as error:
+                self._refuse_message(client, error)
             except Exception as error:  # the bridge's bug must not take the server down
                 self.stats["handler_errors"] += 1
                 self._log.warning("handler", "touch server: on_message failed: %r", error)
+
+    def _refuse_message(self, client: _Client, error: ValueError) -> None:
+        """Count, log (rate-limited) and answer (rate-limited) a refused message."""
+        self.stats["messages_refused"] += 1
+        self._log.warning("bad", "touch server: bad message from %s: %s", client.id, error)
+        if client.error_tokens >= 1.0:
+            client.error_tokens -= 1.0
+            client.texts.append(protocol.encode_text("error", reason=str(error)))
+            client.wake.set()
 
     async def _send_loop(self, client: _Client) -> None:
         connection = client.connection
@@ -530,16 +578,20 @@ class TouchServer:
             while True:
                 await client.wake.wait()
                 client.wake.clear()
-                while client.model is not None or client.texts or client.pose is not None:
+                # texts, the model, the latest pose, then this client's own frames (structures,
+                # caps: the page draws the model without them)
+                while client.model is not None or client.texts or client.pose is not None or client.frames:
                     if client.texts:
                         await connection.send(client.texts.popleft())
                     elif client.model is not None:
                         frame, client.model = client.model, None
                         await connection.send(frame)
-                    else:
+                    elif client.pose is not None:
                         frame, client.pose = client.pose, None
                         await connection.send(frame)
                         self.stats["poses_sent"] += 1
+                    else:
+                        await connection.send(client.frames.pop(next(iter(client.frames))))
         except ConnectionClosed:
             pass
         except asyncio.CancelledError:

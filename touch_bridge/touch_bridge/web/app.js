@@ -1,10 +1,19 @@
 // palpate touch page: renders the dual model as a skinned mesh (one bone per particle,
 // bones siblings) and sends touches, pins and cuts to the bridge over a WebSocket.
-// Wire format: touch_bridge/protocol.py (and docs/touch_page.md).
+// Wire format: touch_bridge/protocol.py (and docs/touch_page.md).  Each capability beyond
+// pull / pin / cut has its own module: structures.js (the structure panel), clip.js (clip
+// planes and their caps), measure.js (distances), slices.js (the image), xr.js (VR);
+// surface.js skins the surface on the CPU for the page's own picks.
 import * as THREE from 'three';
+import { Clipping, parseCaps } from './clip.js';
+import { Measurements } from './measure.js';
+import { Structures, parseStructures } from './structures.js';
+import { Surface } from './surface.js';
 
 const MODEL_MAGIC = 0x4d504c50; // "PLPM" read as little-endian u32
 const POSE_MAGIC = 0x50504c50;  // "PLPP"
+const STRUCTURES_MAGIC = 0x53504c50; // "PLPS"
+const CAP_MAGIC = 0x43504c50;   // "PLPC"
 const TAP_PX = 24;              // a pin within this many pixels of a tap is hit
 const CUT_STEP_PX = 3;          // stroke sampling on screen
 
@@ -49,7 +58,7 @@ function placeCamera() {
 
 function fitView() {
   if (!model) return;
-  const geometry = model.mesh.geometry;
+  const geometry = model.geometry;
   if (!geometry.boundingBox) geometry.computeBoundingBox();
   const sphere = geometry.boundingBox.getBoundingSphere(new THREE.Sphere());
   view.target.copy(sphere.center);
@@ -69,7 +78,22 @@ const ui = {
   particles: document.getElementById('show-particles'),
 };
 
-function makeMaterial() {
+const panel = {
+  structures: document.getElementById('structure-list'),
+  planes: document.getElementById('plane-list'),
+  measurements: document.getElementById('measure-list'),
+};
+const structures = new Structures(panel.structures, () => { applyLook(); clip.recolour(); sendView(); });
+const clip = new Clipping({ scene, list: panel.planes, structures, sendView: () => sendView(), model: () => model });
+const measure = new Measurements({ scene, list: panel.measurements, labels: document.getElementById('labels'),
+                                   project: (p) => project(p), storage: storageOrNull() });
+
+function storageOrNull() {
+  try { return window.localStorage; } catch { return null; } // a sandboxed page has none
+}
+
+// One material per structure row: its opacity, the see-through look, the rest-frame clip planes.
+function makeMaterial(row) {
   const kind = ui.shader.value;
   let material;
   if (kind === 'normals') material = new THREE.MeshNormalMaterial();
@@ -79,21 +103,63 @@ function makeMaterial() {
     material = new THREE.MeshStandardMaterial({ color: 0xffffff, vertexColors: true, roughness: 0.55, metalness: 0.0, flatShading: kind === 'flat' });
   } else material = new THREE.MeshStandardMaterial({ color: 0xc4524a, roughness: 0.55, metalness: 0.0, flatShading: kind === 'flat' });
   material.side = THREE.DoubleSide;
-  if (ui.transparent.checked) {
+  const opacity = Math.min(structures.opacityOfRow(row), ui.transparent.checked ? 0.35 : 1);
+  if (opacity < 1) {
     material.transparent = true;
-    material.opacity = 0.35;
+    material.opacity = opacity;
     material.depthWrite = false;
   }
-  return material;
+  return clip.clipMaterial(material);
 }
 
 function applyLook() {
   if (!model) return;
-  model.mesh.material.dispose();
-  model.mesh.material = makeMaterial();
+  for (const mesh of model.meshes) {
+    mesh.material.dispose();
+    mesh.material = makeMaterial(mesh.userData.row);
+    mesh.visible = structures.visibleRow(mesh.userData.row);
+  }
   const show = ui.particles.checked || ui.transparent.checked;
   model.points.visible = show;
   model.lines.visible = show;
+}
+
+// One SkinnedMesh per structure, all sharing the geometry's attributes and the skeleton.
+function buildMeshes() {
+  for (const mesh of model.meshes) { scene.remove(mesh); mesh.geometry.dispose(); mesh.material.dispose(); }
+  model.meshes = [];
+  const rows = structures.faces;
+  const counts = new Uint32Array(structures.table.length);
+  for (let f = 0; f < model.F; f++) if (rows[f] < counts.length) counts[rows[f]]++;
+  for (let row = 0; row < counts.length; row++) {
+    if (counts[row] === 0) continue;
+    const index = new Uint32Array(counts[row] * 3);
+    let n = 0;
+    for (let f = 0; f < model.F; f++) {
+      if (rows[f] !== row) continue;
+      index[n++] = model.faces[3 * f]; index[n++] = model.faces[3 * f + 1]; index[n++] = model.faces[3 * f + 2];
+    }
+    const geometry = new THREE.BufferGeometry();
+    for (const [name, attribute] of Object.entries(model.geometry.attributes)) geometry.setAttribute(name, attribute);
+    geometry.setIndex(new THREE.BufferAttribute(index, 1));
+    geometry.boundingBox = model.geometry.boundingBox;
+    const mesh = new THREE.SkinnedMesh(geometry, makeMaterial(row));
+    mesh.bind(model.skeleton, new THREE.Matrix4());
+    mesh.frustumCulled = false;
+    mesh.userData.row = row;
+    mesh.visible = structures.visibleRow(row);
+    model.meshes.push(mesh);
+    scene.add(mesh);
+  }
+}
+
+function onStructures(buffer) {
+  const parsed = parseStructures(buffer);
+  if (!parsed || !model || parsed.version !== model.version || parsed.faces.length !== model.F) return;
+  structures.apply(parsed);
+  buildMeshes();
+  clip.recolour();
+  counters.structureFrames++;
 }
 ui.shader.addEventListener('change', applyLook);
 ui.transparent.addEventListener('change', applyLook);
@@ -101,7 +167,7 @@ ui.particles.addEventListener('change', applyLook);
 
 // -- model and poses ---------------------------------------------------------------------------
 let model = null;
-const counters = { models: 0, poses: 0, posesDropped: 0, sent: 0, errors: 0, frames: 0 };
+const counters = { models: 0, poses: 0, posesDropped: 0, sent: 0, errors: 0, frames: 0, structureFrames: 0 };
 let lastPose = { serial: -1, stamp: 0, version: 0, received: 0 };
 const poseListeners = [];
 
@@ -128,11 +194,13 @@ function buildModel(buffer) {
     skinWeight[v * 4 + k] = rawWeight[v * K + k];
   }
   const geometry = new THREE.BufferGeometry();
-  geometry.setAttribute('position', new THREE.BufferAttribute(new Float32Array(vertices), 3));
-  geometry.setIndex(new THREE.BufferAttribute(new Uint32Array(faces), 1));
+  const restVertices = new Float32Array(vertices), faceList = new Uint32Array(faces);
+  geometry.setAttribute('position', new THREE.BufferAttribute(restVertices, 3));
+  geometry.setIndex(new THREE.BufferAttribute(faceList, 1));
   geometry.setAttribute('skinIndex', new THREE.Uint16BufferAttribute(skinIndex, 4));
   geometry.setAttribute('skinWeight', new THREE.Float32BufferAttribute(skinWeight, 4));
   geometry.computeVertexNormals();
+  geometry.computeBoundingBox();
   if (labelled) {
     const rgb = new Float32Array(V * 3);
     for (let v = 0; v < V; v++) for (let c = 0; c < 3; c++) rgb[v * 3 + c] = colours[v * 4 + c] / 255;
@@ -149,10 +217,7 @@ function buildModel(buffer) {
     bones.push(bone);
     inverses.push(new THREE.Matrix4().makeTranslation(-rest[3 * i], -rest[3 * i + 1], -rest[3 * i + 2]));
   }
-  const mesh = new THREE.SkinnedMesh(geometry, makeMaterial());
-  mesh.add(root);
-  mesh.bind(new THREE.Skeleton(bones, inverses), new THREE.Matrix4());
-  mesh.frustumCulled = false;
+  const skeleton = new THREE.Skeleton(bones, inverses);
 
   const particlePositions = new THREE.BufferAttribute(new Float32Array(rest), 3);
   const pointGeometry = new THREE.BufferGeometry();
@@ -166,15 +231,23 @@ function buildModel(buffer) {
   points.renderOrder = lines.renderOrder = 2;
 
   if (model) {
-    scene.remove(model.mesh, model.points, model.lines);
-    model.mesh.geometry.dispose(); model.mesh.material.dispose(); model.mesh.skeleton.dispose();
+    for (const mesh of model.meshes) { scene.remove(mesh); mesh.geometry.dispose(); mesh.material.dispose(); }
+    scene.remove(model.root, model.points, model.lines);
+    model.geometry.dispose(); model.skeleton.dispose();
     model.points.geometry.dispose(); model.lines.geometry.dispose();
+    clip.dropCaps();
   }
   const first = model === null;
-  model = { version, V, F, P, mesh, bones, points, lines, particlePositions, restParticles: rest, labelled };
-  scene.add(mesh, points, lines);
+  const surface = new Surface({ restVertices, faces: faceList, skinIndex, skinWeight, restParticles: rest });
+  model = { version, V, F, P, geometry, skeleton, root, meshes: [], bones, points, lines, particlePositions,
+            restParticles: rest, faces: faceList, labelled, surface };
+  scene.add(root, points, lines);
+  structures.reset(F);
+  buildMeshes();
   applyLook();
   if (first) fitView();
+  measure.setModel(version, V, view.size * 0.03);
+  if (clip.planes.length || structures.anyHidden()) sendView(); // the bridge makes this model's caps
   counters.models++;
 }
 
@@ -192,7 +265,7 @@ function applyPoses(buffer) {
   }
   model.particlePositions.array.set(positions);
   model.particlePositions.needsUpdate = true;
-  model.mesh.boundingSphere = null; // the next pick recomputes it from the new poses
+  model.surface.setPose(positions, orientations);
   counters.poses++;
   lastPose = { serial, stamp, version, received: performance.now() };
   for (const listener of poseListeners) listener(lastPose);
@@ -269,6 +342,7 @@ let connected = false;
 let clientId = null;
 let limits = { max_cut_points: 4096 };
 let statusText = '';
+let lastError = '';
 
 function wsUrl() {
   const scheme = location.protocol === 'https:' ? 'wss' : 'ws';
@@ -282,6 +356,7 @@ function connect() {
     connected = true;
     backoff = 250;
     send({ type: 'hello', viewport: [canvas.clientWidth, canvas.clientHeight] });
+    if (clip.planes.length || structures.anyHidden()) sendView();
     showStatus();
   };
   socket.onmessage = (event) => {
@@ -308,7 +383,11 @@ function onText(text) {
   else if (message.type === 'status') {
     if (typeof message.text === 'string') statusText = message.text;
     if (Array.isArray(message.touches)) showServerTouches(message.touches);
-  } else if (message.type === 'error') { counters.errors++; console.warn('bridge:', message.reason); }
+  } else if (message.type === 'error') {
+    counters.errors++;
+    lastError = String(message.reason);
+    console.warn('bridge:', message.reason);
+  }
   showStatus();
 }
 
@@ -317,6 +396,8 @@ function onBinary(buffer) {
   const magic = new DataView(buffer).getUint32(0, true);
   if (magic === MODEL_MAGIC) buildModel(buffer);
   else if (magic === POSE_MAGIC) applyPoses(buffer);
+  else if (magic === STRUCTURES_MAGIC) onStructures(buffer);
+  else if (magic === CAP_MAGIC) { const caps = parseCaps(buffer); if (caps) clip.applyCaps(caps); }
 }
 
 function send(message) {
@@ -349,12 +430,32 @@ function toNdc(x, y) {
   return new THREE.Vector2(2 * x / canvas.clientWidth - 1, 1 - 2 * y / canvas.clientHeight);
 }
 
-function pick(x, y) {
+// The page's own pick, as the bridge's (page_views.py): the deformed surface, skipping hidden
+// structures and whatever the clip planes remove.  Returns {point, anchor (material point)} or null.
+function pickHit(x, y) {
   if (!model) return null;
-  const raycaster = new THREE.Raycaster();
-  raycaster.setFromCamera(toNdc(x, y), camera);
-  const hits = raycaster.intersectObject(model.mesh, false);
-  return hits.length ? hits[0].point : null;
+  const ray = new THREE.Raycaster();
+  ray.setFromCamera(toNdc(x, y), camera);
+  return pickRay(ray.ray.origin, ray.ray.direction);
+}
+
+function pickRay(origin, direction) {
+  const surface = model.surface;
+  const keepFace = structures.anyHidden() ? (f) => structures.faceShown(f) : null;
+  const hit = surface.raycast(origin, direction, keepFace, clip.keepRest(surface.rest));
+  if (!hit) return null;
+  const anchor = { a: hit.a, b: hit.b, c: hit.c, u: hit.u, v: hit.v, w: hit.w };
+  return { point: origin.clone().addScaledVector(direction, hit.t), anchor };
+}
+
+function pick(x, y) {
+  const hit = pickHit(x, y);
+  return hit ? hit.point : null;
+}
+
+// What this page shows, for the bridge: its picks skip the same, and it answers with the caps.
+function sendView() {
+  return send({ type: 'view', clip: clip.viewPlanes(), hidden: structures.hiddenLabels() });
 }
 
 function forward() { return new THREE.Vector3(0, 0, -1).applyQuaternion(camera.quaternion); }
@@ -418,6 +519,15 @@ canvas.addEventListener('pointerdown', (event) => {
     const pin = nearestPin(x, y);
     if (pin) { pointers.set(event.pointerId, { ...base, role: 'unpin', id: pin }); return; }
   }
+  if (ui.mode === 'clip' && orbitPointers().length === 0) {
+    pointers.set(event.pointerId, { ...base, ...clipPointer(x, y) });
+    return;
+  }
+  if (ui.mode === 'measure' && orbitPointers().length === 0) {
+    const hit = pickHit(x, y);
+    pointers.set(event.pointerId, hit ? { ...base, role: 'measure', anchor: hit.anchor } : { ...base, role: 'orbit' });
+    return;
+  }
   // a second finger joins an orbit gesture instead of pulling
   const hit = orbitPointers().length === 0 ? pick(x, y) : null;
   if (!hit) {
@@ -442,6 +552,10 @@ canvas.addEventListener('pointermove', (event) => {
   if (pointer.role === 'pull') {
     send({ type: 'touch', phase: 'move', id: pointer.id, x, y, camera: cameraDict() });
     if (!serverTouches) setMarker(pointer.id, atDepth(x, y, pointer.depth), false);
+  } else if (pointer.role === 'clip') {
+    clip.move(pointer.plane, -dy * metresPerPixel(clip.planes[pointer.plane]?.handle.position ?? view.target));
+  } else if (pointer.role === 'measure') {
+    if (Math.hypot(x - pointer.startX, y - pointer.startY) > TAP_PX) pointer.role = 'orbit'; // a drag: look around
   } else if (pointer.role === 'cut' && stroke) {
     const last = stroke.points[stroke.points.length - 1];
     if (Math.hypot(x - last[0], y - last[1]) >= CUT_STEP_PX && stroke.points.length < limits.max_cut_points) {
@@ -462,6 +576,23 @@ canvas.addEventListener('pointermove', (event) => {
     }
   }
 });
+
+// In clip mode: drag a plane's handle, or place a new plane on the heart facing the camera
+// (the half towards the camera is cut away); dragging moves the plane along its normal.
+function clipPointer(x, y) {
+  const grabbed = clip.handleAt(x, y, project, TAP_PX);
+  if (grabbed >= 0) return { role: 'clip', plane: grabbed };
+  const hit = pickHit(x, y);
+  if (!hit) return { role: 'orbit' };
+  const rest = model.surface.restPoint(hit.anchor, new THREE.Vector3());
+  if (!clip.add(rest, forward(), hit.anchor, view.size * 0.04)) return { role: 'orbit' };
+  return { role: 'clip', plane: clip.planes.length - 1 };
+}
+
+function metresPerPixel(point) {
+  const depth = point.clone().sub(camera.position).dot(forward());
+  return 2 * depth * Math.tan(THREE.MathUtils.degToRad(camera.fov / 2)) / Math.max(canvas.clientHeight, 1);
+}
 
 function orbit(dx, dy) {
   view.azimuth -= dx * 0.008;
@@ -485,6 +616,8 @@ function finish(event, phase) {
       }
     } else if (!serverTouches) dropMarker(pointer.id);
     send({ type: 'touch', phase, id: pointer.id });
+  } else if (pointer.role === 'measure') {
+    if (phase === 'up') measure.tap(pointer.anchor);
   } else if (pointer.role === 'unpin') {
     if (Math.hypot(pointer.x - pointer.startX, pointer.y - pointer.startY) < TAP_PX) {
       send({ type: 'unpin', id: pointer.id });
@@ -534,9 +667,15 @@ document.getElementById('clear-pins').addEventListener('click', () => {
   if (!serverTouches) for (const [id, marker] of [...markers]) if (marker.pinned) dropMarker(id);
 });
 document.getElementById('reset-view').addEventListener('click', fitView);
+document.getElementById('panel-toggle').addEventListener('click', () => document.getElementById('panel').classList.toggle('closed'));
+document.getElementById('show-all').addEventListener('click', () => structures.showAll());
+document.getElementById('clear-clips').addEventListener('click', () => clip.clear());
+document.getElementById('clear-measurements').addEventListener('click', () => measure.clear());
 
 // -- frame loop --------------------------------------------------------------------------------
 const frameTimes = [];
+const frameIntervals = []; // the last frames' periods [ms]: what a frame costs (bench/page.py)
+const frameListeners = []; // called each frame, before rendering (modules that follow the heart)
 
 function fps() {
   if (frameTimes.length < 2) return 0;
@@ -560,17 +699,23 @@ function resize() {
 let lastStatus = 0;
 function frame(now) {
   resize();
+  if (model) {
+    clip.update(model.surface);
+    measure.update(model.surface, !renderer.xr.isPresenting);
+  }
+  for (const listener of frameListeners) listener(now);
   renderer.render(scene, camera);
   counters.frames++;
+  if (frameTimes.length) frameIntervals.push(now - frameTimes[frameTimes.length - 1]);
+  if (frameIntervals.length > 600) frameIntervals.shift();
   frameTimes.push(now);
   while (frameTimes.length > 2 && now - frameTimes[0] > 1000) frameTimes.shift();
   if (now - lastStatus > 500) { lastStatus = now; showStatus(); }
-  requestAnimationFrame(frame);
 }
 
 placeCamera();
 connect();
-requestAnimationFrame(frame);
+renderer.setAnimationLoop(frame); // (not requestAnimationFrame: in VR the headset's frames drive it)
 
 // -- hooks for tests and benchmarks -------------------------------------------------------------
 window.__palpate = {
@@ -590,6 +735,33 @@ window.__palpate = {
   },
   fitView,
   onPose: (listener) => poseListeners.push(listener),
+  frameIntervals: () => [...frameIntervals],
+  lastError: () => lastError,
+  pickHit: (x, y) => { const hit = pickHit(x, y); return hit ? { point: hit.point.toArray(), anchor: hit.anchor } : null; },
+  structures: {
+    table: () => structures.table.map((s) => ({ ...s, visible: structures.setting(s.label).visible,
+                                               opacity: structures.setting(s.label).opacity })),
+    set: (label, settings) => structures.set(label, settings),
+    only: (label) => structures.only(label),
+    showAll: () => structures.showAll(),
+    meshes: () => (model ? model.meshes.map((m) => ({ row: m.userData.row, visible: m.visible,
+                                                      faces: m.geometry.index.count / 3 })) : []),
+  },
+  clip: {
+    add: (point, normal) => clip.add(new THREE.Vector3(...point), new THREE.Vector3(...normal), null, view.size * 0.04),
+    move: (index, distance) => clip.move(index, distance),
+    clear: () => clip.clear(),
+    planes: () => clip.viewPlanes(),
+    caps: () => clip.capCells(),
+    capsReceived: () => clip.capsReceived,
+  },
+  measure: {
+    add: (a, b) => measure.add(a, b) !== null,
+    lengths: () => measure.lengths(),
+    count: () => measure.items.length,
+    refused: () => measure.refused,
+    clear: () => measure.clear(),
+  },
   // (w*h*4) RGBA bytes of the rendered canvas, scaled down: a cheap pixel check
   snapshot: (w = 64, h = 48) => {
     const small = document.createElement('canvas');
