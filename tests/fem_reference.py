@@ -41,7 +41,9 @@ from scipy.sparse.linalg import cg
 from skfem import Basis, ElementHex1, ElementVector, MeshHex, asm
 from skfem.models.elasticity import lame_parameters, linear_elasticity
 
-__all__ = ["VoxelMesh", "FemSolution", "voxel_mesh", "coarsen", "hex_stiffness", "assemble", "solve"]
+__all__ = ["VoxelMesh", "FemSolution", "voxel_mesh", "coarsen", "hex_stiffness", "assemble", "solve",
+           "solve_constrained", "graded_mesh", "box_stiffnesses", "rigid_modes", "dof_mask", "check_no_rigid_motion", "check_poisson_ratio",
+           "element_moduli"]
 
 _REF = MeshHex()
 #: (8, 3) int: corner offset (0 or 1 per grid axis) of each local node, in scikit-fem's element order.
@@ -61,16 +63,19 @@ class VoxelMesh:
     voxels : (m, 3) int64 ndarray
         Voxel index ``(i, j, k)`` of each element.
     corners : (n, 3) int64 ndarray
-        Corner-lattice index of each node: node ``c`` lies at
+        Corner-lattice index of each node: on a uniform grid node ``c`` lies at
         ``origin + direction @ (spacing * (corners[c] - 0.5))``.
     shape : tuple of int
         Shape ``(X, Y, Z)`` of the mask.
     spacing : (3,) float64 ndarray
-        Voxel size along each grid axis, metres.
+        Voxel size along each grid axis, metres (on a graded grid: the smallest).
     origin : (3,) float64 ndarray
         Centre of voxel ``(0, 0, 0)``, metres.
     direction : (3, 3) float64 ndarray
         Orthogonal matrix whose columns are the grid axes in the model frame.
+    sizes : (m, 3) float64 ndarray or None
+        Each element's box edges along the grid axes, metres, on a graded grid
+        (:func:`graded_mesh`); None on a uniform one, where every element is ``spacing``.
     """
 
     nodes: np.ndarray
@@ -81,6 +86,11 @@ class VoxelMesh:
     spacing: np.ndarray
     origin: np.ndarray
     direction: np.ndarray
+    sizes: np.ndarray | None = None
+
+    def element_sizes(self) -> np.ndarray:
+        """(m, 3) box edges of every element, metres."""
+        return np.broadcast_to(self.spacing, self.voxels.shape) if self.sizes is None else self.sizes
 
 
 @dataclass(frozen=True)
@@ -151,23 +161,70 @@ def voxel_mesh(mask, spacing, *, origin=None, direction=None) -> VoxelMesh:
     """
     mask = _as_mask(mask)
     spacing = _as_spacing(spacing)
+    origin, direction = _check_frame(origin, direction)
+    voxels, hexes, corners = _lattice(mask)
+    nodes = origin + (spacing * (corners - 0.5)) @ direction.T
+    return VoxelMesh(nodes=nodes, hexes=hexes, voxels=voxels, corners=corners, shape=mask.shape,
+                     spacing=spacing, origin=origin, direction=direction)
+
+
+def _check_frame(origin, direction) -> tuple[np.ndarray, np.ndarray]:
     origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64)
     direction = np.eye(3) if direction is None else np.asarray(direction, dtype=np.float64)
     if origin.shape != (3,) or not np.all(np.isfinite(origin)):
         raise ValueError(f"origin must be a finite (3,) vector, got {origin!r}")
     if direction.shape != (3, 3) or not np.allclose(direction.T @ direction, np.eye(3), atol=1e-9):
         raise ValueError(f"direction must be an orthogonal 3x3 matrix (a rotation), got {direction!r}")
+    return origin, direction
 
-    voxels = np.argwhere(mask).astype(np.int64)  # (m, 3), C order
+
+def _lattice(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(m, 3) voxels in C order, (m, 8) their nodes, (n, 3) the nodes' corner-lattice indices."""
+    voxels = np.argwhere(mask).astype(np.int64)
     lattice = tuple(s + 1 for s in mask.shape)
     corner = voxels[:, None, :] + CORNERS[None, :, :]  # (m, 8, 3)
     keys = np.ravel_multi_index(tuple(np.moveaxis(corner, -1, 0)), lattice)
     unique, hexes = np.unique(keys, return_inverse=True)
     corners = np.stack(np.unravel_index(unique, lattice), axis=1).astype(np.int64)
-    nodes = origin + (spacing * (corners - 0.5)) @ direction.T
-    return VoxelMesh(nodes=nodes, hexes=hexes.reshape(-1, 8).astype(np.int64), voxels=voxels,
-                     corners=corners, shape=mask.shape, spacing=spacing, origin=origin,
-                     direction=direction)
+    return voxels, hexes.reshape(-1, 8).astype(np.int64), corners
+
+
+def graded_mesh(edges, *, mask=None, origin=None, direction=None) -> VoxelMesh:
+    """Mesh a tensor-product grid of boxes whose edges need not be uniform (fine where it matters).
+
+    Parameters
+    ----------
+    edges : sequence of three 1-D array_like
+        Node coordinates along each grid axis, metres, strictly increasing (``len >= 2``).
+    mask : (X, Y, Z) bool array_like, optional
+        Which boxes are foreground, ``X = len(edges[0]) - 1`` ...; default all.
+    origin : (3,) array_like, optional
+        Model-frame position of grid coordinate (0, 0, 0), metres; default zeros.
+    direction : (3, 3) array_like, optional
+        Orthogonal matrix, columns the grid axes in the model frame; default identity.
+
+    Returns
+    -------
+    VoxelMesh
+        With ``sizes`` set (each box's edges); ``origin`` is the centre of box ``(0, 0, 0)``.
+    """
+    edges = [np.asarray(e, dtype=np.float64) for e in edges]
+    if len(edges) != 3 or any(e.ndim != 1 or len(e) < 2 or not np.all(np.isfinite(e))
+                              or not np.all(np.diff(e) > 0) for e in edges):
+        raise ValueError("edges must be three finite, strictly increasing 1-D arrays of at least 2 values")
+    shape = tuple(len(e) - 1 for e in edges)
+    mask = _as_mask(np.ones(shape, dtype=bool) if mask is None else mask)
+    if mask.shape != shape:
+        raise ValueError(f"mask must have the grid's shape {shape}, got {mask.shape}")
+    shift, direction = _check_frame(origin, direction)
+    voxels, hexes, corners = _lattice(mask)
+    grid = np.stack([e[c] for e, c in zip(edges, corners.T)], axis=1)
+    widths = [np.diff(e) for e in edges]
+    sizes = np.stack([w[v] for w, v in zip(widths, voxels.T)], axis=1)
+    first = np.array([(e[0] + e[1]) / 2 for e in edges])
+    return VoxelMesh(nodes=shift + grid @ direction.T, hexes=hexes, voxels=voxels, corners=corners,
+                     shape=shape, spacing=np.array([w.min() for w in widths]),
+                     origin=shift + direction @ first, direction=direction, sizes=sizes)
 
 
 def coarsen(mask, spacing, factor: int = 2):
@@ -208,10 +265,11 @@ def coarsen(mask, spacing, factor: int = 2):
     return coarse, spacing * f, spacing * (f - 1) / 2
 
 
-def _check_material(poisson_ratio) -> float:
+def check_poisson_ratio(poisson_ratio) -> float:
+    """``poisson_ratio`` as a float in [0, 0.5), or ValueError."""
     nu = float(poisson_ratio)
-    if not (0.0 < nu < 0.5):
-        raise ValueError(f"poisson_ratio must be in (0, 0.5) (0.5 is incompressible), got {poisson_ratio!r}")
+    if not (0.0 <= nu < 0.5):
+        raise ValueError(f"poisson_ratio must be in [0, 0.5) (0.5 is incompressible), got {poisson_ratio!r}")
     return nu
 
 
@@ -223,7 +281,7 @@ def hex_stiffness(spacing, poisson_ratio: float, direction=None) -> np.ndarray:
     spacing : (3,) array_like
         Box edges along the grid axes, metres.
     poisson_ratio : float
-        In (0, 0.5).
+        In [0, 0.5).
     direction : (3, 3) array_like, optional
         Grid axes in the model frame (columns); default identity.
 
@@ -234,7 +292,7 @@ def hex_stiffness(spacing, poisson_ratio: float, direction=None) -> np.ndarray:
         (:data:`CORNERS`). Multiply by the element's ``E``.
     """
     spacing = _as_spacing(spacing)
-    nu = _check_material(poisson_ratio)
+    nu = check_poisson_ratio(poisson_ratio)
     box = MeshHex(_REF.p * spacing[:, None], _REF.t)
     basis = Basis(box, ElementVector(ElementHex1()))
     K = asm(linear_elasticity(*lame_parameters(1.0, nu)), basis).toarray()
@@ -247,7 +305,43 @@ def hex_stiffness(spacing, poisson_ratio: float, direction=None) -> np.ndarray:
     return 0.5 * (K + K.T)
 
 
-def _element_moduli(mesh: VoxelMesh, youngs_modulus) -> np.ndarray:
+#: Box edges at which :func:`box_stiffnesses` samples the element matrix (any 6 whose features are independent).
+_SAMPLE_BOXES = np.array([[1, 1, 1], [2, 1, 1], [1, 2, 1], [1, 1, 2], [1, 2, 3], [3, 1, 2]], dtype=np.float64)
+
+
+def _box_features(sizes: np.ndarray) -> np.ndarray:
+    """(k, 6): the Q1 box matrix is ``sum_f feature_f M_f``, exactly (full integration): the
+    derivative pair (p, q) integrates to ``V / (h_p h_q)``, i.e. ``V / h_p**2`` or the third edge."""
+    hx, hy, hz = np.asarray(sizes, dtype=np.float64).T
+    return np.stack([hy * hz / hx, hx * hz / hy, hx * hy / hz, hx, hy, hz], axis=-1)
+
+
+def box_stiffnesses(sizes, poisson_ratio: float, direction=None) -> np.ndarray:
+    """Element matrices of many boxes at once, for ``E = 1 Pa`` (graded grids).
+
+    Six :func:`hex_stiffness` samples determine the matrix of every box: it is linear in the
+    six size features of ``_box_features``.
+
+    Parameters
+    ----------
+    sizes : (k, 3) array_like
+        Box edges along the grid axes, metres.
+    poisson_ratio : float
+        In [0, 0.5).
+    direction : (3, 3) array_like, optional
+        Grid axes in the model frame (columns); default identity.
+
+    Returns
+    -------
+    (k, 24, 24) float64 ndarray
+        As :func:`hex_stiffness`, one per box.
+    """
+    samples = np.stack([hex_stiffness(box, poisson_ratio, direction) for box in _SAMPLE_BOXES])
+    basis = np.linalg.solve(_box_features(_SAMPLE_BOXES), samples.reshape(6, -1))
+    return (_box_features(sizes) @ basis).reshape(-1, 24, 24)
+
+
+def element_moduli(mesh: VoxelMesh, youngs_modulus) -> np.ndarray:
     E = np.asarray(youngs_modulus, dtype=np.float64)
     m = len(mesh.hexes)
     if E.ndim == 0:
@@ -271,25 +365,29 @@ def assemble(mesh: VoxelMesh, *, youngs_modulus, poisson_ratio: float) -> sp.csr
     youngs_modulus : float, (m,) or mask-shaped array_like
         Pascals, per element (only the foreground values of a mask-shaped array are used).
     poisson_ratio : float
-        In (0, 0.5).
+        In [0, 0.5).
 
     Returns
     -------
     (3 n, 3 n) scipy.sparse.csr_matrix
         N/m; dof ``3 i + c`` is component ``c`` of node ``i``.
     """
-    E = _element_moduli(mesh, youngs_modulus)
-    ke = hex_stiffness(mesh.spacing, poisson_ratio, mesh.direction)
+    E = element_moduli(mesh, youngs_modulus)
+    if mesh.sizes is None:
+        ke = hex_stiffness(mesh.spacing, poisson_ratio, mesh.direction).reshape(1, -1)
+    else:
+        sizes, which = np.unique(mesh.sizes, axis=0, return_inverse=True)
+        ke = box_stiffnesses(sizes, poisson_ratio, mesh.direction).reshape(len(sizes), -1)[which.ravel()]
     n = len(mesh.nodes)
     index = np.int32 if 3 * n < 2**31 else np.int64
     dofs = (3 * mesh.hexes[:, :, None] + np.arange(3)).reshape(-1, 24).astype(index)
     rows = np.repeat(dofs, 24, axis=1).ravel()
     cols = np.tile(dofs, (1, 24)).ravel()
-    data = (E[:, None] * ke.reshape(1, -1)).ravel()
+    data = (E[:, None] * ke).ravel()
     return sp.coo_matrix((data, (rows, cols)), shape=(3 * n, 3 * n)).tocsr()
 
 
-def _rigid_modes(points: np.ndarray) -> np.ndarray:
+def rigid_modes(points: np.ndarray) -> np.ndarray:
     """(3 k, 6) translations and small rotations (about the centroid) of ``points`` (k, 3)."""
     p = points - points.mean(axis=0)
     p = p / max(float(np.abs(p).max()), 1e-300)
@@ -302,7 +400,7 @@ def _rigid_modes(points: np.ndarray) -> np.ndarray:
     return B.reshape(-1, 6)
 
 
-def _as_dof_mask(name: str, mask, n: int) -> np.ndarray:
+def dof_mask(name: str, mask, n: int) -> np.ndarray:
     mask = np.asarray(mask)
     if mask.dtype != bool:
         raise ValueError(f"{name} must be a boolean mask over the nodes, got dtype {mask.dtype}")
@@ -313,7 +411,7 @@ def _as_dof_mask(name: str, mask, n: int) -> np.ndarray:
     raise ValueError(f"{name} must have shape ({n},) or ({n}, 3) (per component), got {mask.shape}")
 
 
-def _check_no_rigid_motion(mesh: VoxelMesh, fixed: np.ndarray) -> None:
+def check_no_rigid_motion(mesh: VoxelMesh, fixed: np.ndarray) -> None:
     """Raise unless the constrained dofs ``fixed`` (n, 3) stop every face-connected piece moving rigidly."""
     mask = np.zeros(mesh.shape, dtype=bool)
     mask[tuple(mesh.voxels.T)] = True
@@ -321,12 +419,64 @@ def _check_no_rigid_motion(mesh: VoxelMesh, fixed: np.ndarray) -> None:
     piece = labels[tuple(mesh.voxels.T)]
     for label in range(1, count + 1):
         nodes = np.unique(mesh.hexes[piece == label])
-        rows = _rigid_modes(mesh.nodes[nodes])[fixed[nodes].ravel()]
+        rows = rigid_modes(mesh.nodes[nodes])[fixed[nodes].ravel()]
         if rows.shape[0] < 6 or np.linalg.matrix_rank(rows, tol=1e-8) < 6:
             raise ValueError(
                 f"the constraints leave a rigid-body motion free (piece {label} of {count}, "
                 f"{int(np.sum(piece == label))} face-connected voxels): the problem would be "
                 "singular; clamp or prescribe more nodes")
+
+
+def solve_constrained(K: sp.spmatrix, fixed: np.ndarray, u0: np.ndarray, near_null: np.ndarray, *,
+                      rtol: float = 1e-10, maxiter: int = 2000, x0: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, int]:
+    """Solve ``K u = 0`` on the free dofs with ``u = u0`` on the ``fixed`` ones (AMG + CG).
+
+    Parameters
+    ----------
+    K : (N, N) scipy.sparse matrix
+        Symmetric stiffness, N/m, with 3x3 node blocks (dof ``3 i + c``).
+    fixed : (N,) bool ndarray
+        Constrained dofs.
+    u0 : (N,) float64 ndarray
+        Their values, metres (ignored on the free dofs).
+    near_null : (N, k) float64 ndarray
+        Near-null space for smoothed aggregation (the rigid modes in the dofs' basis).
+    rtol, maxiter : float, int
+        Conjugate-gradient tolerance (residual 2-norm relative to the right-hand side) and
+        iteration limit (RuntimeError beyond it).
+    x0 : (N,) float64 ndarray, optional
+        Starting guess for the free dofs (a previous solution); default ``u0``.
+
+    Returns
+    -------
+    u : (N,) float64 ndarray
+        Displacement, equal to ``u0`` on the fixed dofs.
+    iterations : int
+        Conjugate-gradient iterations.
+    """
+    u0 = np.where(fixed, u0, 0.0)
+    # Symmetric elimination: zero the constrained rows and columns, put `scale` on their diagonal.
+    keep = sp.diags((~fixed).astype(np.float64))
+    scale = float(K.diagonal()[fixed].mean())
+    A = (keep @ K @ keep + sp.diags(scale * fixed)).tocsr()
+    A.eliminate_zeros()
+    b = -(keep @ (K @ u0)) + scale * u0
+    A = A.tobsr(blocksize=(3, 3))
+    amg = pyamg.smoothed_aggregation_solver(A, B=near_null)
+    iterations = 0
+
+    def count(_):
+        nonlocal iterations
+        iterations += 1
+
+    start = u0 if x0 is None else np.where(fixed, u0, x0)
+    u, info = cg(A, b, x0=start, rtol=rtol, maxiter=maxiter, M=amg.aspreconditioner(), callback=count)
+    if info != 0:
+        residual = np.linalg.norm(b - A @ u) / np.linalg.norm(b)
+        raise RuntimeError(f"CG did not converge in {maxiter} iterations (relative residual {residual:.2e})")
+    u[fixed] = u0[fixed]
+    return u, iterations
 
 
 def solve(mesh: VoxelMesh, *, youngs_modulus, poisson_ratio: float, clamped, prescribed,
@@ -339,7 +489,7 @@ def solve(mesh: VoxelMesh, *, youngs_modulus, poisson_ratio: float, clamped, pre
     youngs_modulus : float, (m,) or mask-shaped array_like
         Pascals (> 0), per element allowed (e.g. a stiff inclusion).
     poisson_ratio : float
-        In (0, 0.5).
+        In [0, 0.5).
     clamped : (n,) or (n, 3) bool array_like
         Nodes (or node components) held at zero displacement. Must not be empty.
     prescribed : (n,) or (n, 3) bool array_like
@@ -357,8 +507,8 @@ def solve(mesh: VoxelMesh, *, youngs_modulus, poisson_ratio: float, clamped, pre
     """
     start = time.perf_counter()
     n = len(mesh.nodes)
-    clamped = _as_dof_mask("clamped", clamped, n)
-    prescribed = _as_dof_mask("prescribed", prescribed, n)
+    clamped = dof_mask("clamped", clamped, n)
+    prescribed = dof_mask("prescribed", prescribed, n)
     d = np.asarray(displacement, dtype=np.float64)
     if d.shape != (3,) or not np.all(np.isfinite(d)) or not np.any(d):
         raise ValueError(f"displacement must be a finite, non-zero (3,) vector (metres), got {displacement!r}")
@@ -369,33 +519,14 @@ def solve(mesh: VoxelMesh, *, youngs_modulus, poisson_ratio: float, clamped, pre
     if (clamped & prescribed).any():
         raise ValueError(f"clamped and prescribed overlap on {int((clamped & prescribed).any(axis=1).sum())} "
                          "node(s): a dof cannot be both held and moved")
-    _check_material(poisson_ratio)
-    E = _element_moduli(mesh, youngs_modulus)
+    check_poisson_ratio(poisson_ratio)
+    E = element_moduli(mesh, youngs_modulus)
     fixed = clamped | prescribed
-    _check_no_rigid_motion(mesh, fixed)
+    check_no_rigid_motion(mesh, fixed)
 
     K = assemble(mesh, youngs_modulus=E, poisson_ratio=poisson_ratio)
     u0 = np.where(prescribed, d, 0.0).ravel()
-    fixed = fixed.ravel()
-    # Symmetric elimination: zero the constrained rows and columns, put `scale` on their diagonal.
-    keep = sp.diags((~fixed).astype(np.float64))
-    scale = float(K.diagonal()[fixed].mean())
-    A = (keep @ K @ keep + sp.diags(scale * fixed)).tocsr()
-    A.eliminate_zeros()
-    b = -(keep @ (K @ u0)) + scale * u0
-    A = A.tobsr(blocksize=(3, 3))
-    amg = pyamg.smoothed_aggregation_solver(A, B=_rigid_modes(mesh.nodes))
-    iterations = 0
-
-    def count(_):
-        nonlocal iterations
-        iterations += 1
-
-    u, info = cg(A, b, x0=u0, rtol=rtol, maxiter=maxiter, M=amg.aspreconditioner(), callback=count)
-    if info != 0:
-        residual = np.linalg.norm(b - A @ u) / np.linalg.norm(b)
-        raise RuntimeError(f"CG did not converge in {maxiter} iterations (relative residual {residual:.2e})")
-    u[fixed] = u0[fixed]
+    u, iterations = solve_constrained(K, fixed.ravel(), u0, rigid_modes(mesh.nodes), rtol=rtol, maxiter=maxiter)
     force = (K @ u).reshape(n, 3)
     reaction = np.where(prescribed, force, 0.0).sum(axis=0)
     return FemSolution(displacement=u.reshape(n, 3), reaction=reaction,

@@ -66,9 +66,9 @@ def test_coarsen_majority_and_shift():
 
 # --- 1. uniaxial stretch (uniform strain: exact for trilinear hexahedra) ------------------------
 
-@pytest.mark.parametrize("axis", [0, 1, 2])
-def test_uniaxial_stretch_with_rollers_is_exact(axis):
-    E, nu, d = 12e3, 0.3, 0.05 * MM
+@pytest.mark.parametrize("axis, nu", [(0, 0.3), (1, 0.3), (2, 0.3), (0, 0.0)])
+def test_uniaxial_stretch_with_rollers_is_exact(axis, nu):
+    E, d = 12e3, 0.05 * MM
     shape = [3, 3, 3]
     shape[axis] = 7
     spacing = np.array([1.0, 2.0, 1.5]) * MM
@@ -232,7 +232,7 @@ def test_bad_solve_input():
     refused("youngs_modulus must be positive", youngs_modulus=np.r_[np.full(m - 1, 5e3), np.nan])
     refused("youngs_modulus must be a scalar", youngs_modulus=np.full(m + 1, 5e3))
     refused("incompressible", poisson_ratio=0.5)
-    refused("poisson_ratio", poisson_ratio=0.0)
+    refused("poisson_ratio", poisson_ratio=np.nan)
     refused("poisson_ratio", poisson_ratio=-0.2)
     refused("clamped must have shape", clamped=np.ones(n + 1, dtype=bool))
     refused("prescribed must be a boolean", prescribed=np.flatnonzero(bc["prescribed"]))
