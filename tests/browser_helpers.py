@@ -89,3 +89,93 @@ def touch_drag(cdp, starts: list[tuple[float, float]], ends: list[tuple[float, f
     for step in range(1, steps + 1):
         cdp.send("Input.dispatchTouchEvent", {"type": "touchMove", "touchPoints": points(step / steps)})
     cdp.send("Input.dispatchTouchEvent", {"type": "touchEnd", "touchPoints": []})
+
+
+class PageBridge:
+    """The bridge node's path for page messages without ROS: a TouchServer, a BridgeCore between
+    it and a list of the touch events it emits (what the node publishes on /touch) and, with
+    ``sim=True``, the simulation core those events drive (what the sim node does with /touch).
+
+    ``step(n)`` applies the events received since the last step to the simulation, steps it ``n``
+    times and sends each pose frame through the core to the page, as the node set does at 60 Hz.
+    """
+
+    def __init__(self, model, *, sim: bool = False, **server_options) -> None:
+        import numpy as np
+
+        from touch_bridge.bridge_core import BridgeCore
+        from touch_bridge.server import TouchServer
+
+        self.model = model
+        self.events: list = []
+        self.cuts: list = []
+        self._applied = 0
+        self.core = BridgeCore(emit_touch=self.events.append, emit_cut=self.cuts.append, backend="numba")
+        self.server = TouchServer(on_message=self.core.on_page_message, on_disconnect=self.core.on_page_disconnect,
+                                  **server_options)
+        self.core.page = self.server
+        self.sim = None
+        if sim:
+            from dual_model_sim.solver import Simulation
+
+            self.sim = Simulation(model)
+        self._identity = np.tile([0.0, 0.0, 0.0, 1.0], (model.n_particles, 1))
+
+    def __enter__(self) -> "PageBridge":
+        self.server.start()
+        self.core.set_model(self.model)
+        self.core.on_poses(self.model.version, self.model.particles, self._identity)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.stop()
+        self.core.close()
+
+    @property
+    def url(self) -> str:
+        return self.server.url
+
+    def step(self, count: int = 1) -> None:
+        """Apply the new touch events to the simulation, then ``count`` steps, each sent to the page."""
+        events, self._applied = self.events[self._applied:], len(self.events)
+        for event in events:
+            self.apply(event)
+        for _ in range(count):
+            self.sim.step()
+            self.core.on_poses(self.model.version, self.sim.positions, self.sim.orientations)
+
+    def apply(self, event) -> None:
+        """One touch event on the simulation (the sim node's part)."""
+        sim = self.sim
+        if event.kind == "begin":
+            sim.touch_begin(event.touch_id, event.point)
+        elif event.kind == "move":
+            sim.touch_move(event.touch_id, event.point)
+        elif event.kind == "end":
+            sim.touch_end(event.touch_id)
+        elif event.kind == "pin":
+            sim.pin(event.touch_id)
+        elif event.kind == "unpin":
+            sim.unpin(event.touch_id)
+
+
+def open_page(browser, url: str, *, width: int = 800, height: int = 600, errors: list | None = None,
+              structures: bool = True):
+    """A new context and page on ``url``, its model built (and its structures frame in); returns the page.
+    ``errors`` collects page errors and console errors."""
+    context = browser.new_context(viewport={"width": width, "height": height}, has_touch=True, device_scale_factor=1)
+    page = context.new_page()
+    if errors is not None:
+        page.on("pageerror", lambda error: errors.append(str(error)))
+        page.on("console", lambda message: errors.append(message.text) if message.type == "error" else None)
+    page.goto(url)
+    wait_model(page)
+    if structures:
+        page.wait_for_function("() => window.__palpate.stats().structureFrames > 0")
+    return page
+
+
+def wait_frames(page, count: int = 2) -> None:
+    """Wait until the page has rendered ``count`` more frames."""
+    frames = page.evaluate("() => window.__palpate.stats().frames")
+    page.wait_for_function(f"() => window.__palpate.stats().frames >= {frames + count}")

@@ -737,6 +737,8 @@ window.__palpate = {
   onPose: (listener) => poseListeners.push(listener),
   frameIntervals: () => [...frameIntervals],
   lastError: () => lastError,
+  // a raw text frame to the bridge, as a broken or hostile page would send it (bad-input tests)
+  sendText: (text) => { if (!socket || socket.readyState !== WebSocket.OPEN) return false; socket.send(text); return true; },
   pickHit: (x, y) => { const hit = pickHit(x, y); return hit ? { point: hit.point.toArray(), anchor: hit.anchor } : null; },
   structures: {
     table: () => structures.table.map((s) => ({ ...s, visible: structures.setting(s.label).visible,

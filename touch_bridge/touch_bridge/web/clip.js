@@ -239,6 +239,7 @@ export class Clipping {
     const texels = new Uint8Array(cap.cellsU * cap.cellsV * 4);
     const map = new THREE.DataTexture(texels, cap.cellsU, cap.cellsV);
     map.magFilter = map.minFilter = THREE.NearestFilter;
+    map.colorSpace = THREE.SRGBColorSpace; // the structure colours as given, like the surface's
     const material = new THREE.MeshBasicMaterial({ map, alphaTest: 0.5, side: THREE.DoubleSide });
     const uniforms = clipUniforms();
     material.onBeforeCompile = (shader) => injectRestClip(shader, uniforms);
