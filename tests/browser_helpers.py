@@ -54,6 +54,19 @@ def browser_page(url: str, *, width: int = 800, height: int = 600, touch: bool =
             browser.close()
 
 
+@contextlib.contextmanager
+def chromium() -> Iterator[object]:
+    """A headless Chromium (Playwright's Browser) for a test module's pages."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        launched = playwright.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
+        try:
+            yield launched
+        finally:
+            launched.close()
+
+
 def wait_for(predicate: Callable[[], object], *, timeout: float = 20.0, interval: float = 0.05,
              what: str = "condition") -> object:
     """Poll ``predicate`` until truthy (returns its value) or raise TimeoutError naming ``what``."""

@@ -7,7 +7,7 @@ import queue
 import numpy as np
 import pytest
 
-from browser_helpers import CHROMIUM_ARGS, chromium_path, missing_reason, snapshot, touch_drag, wait_for, wait_model
+from browser_helpers import chromium, missing_reason, snapshot, touch_drag, wait_for, wait_model
 from touch_bridge.camera import Camera
 from touch_bridge.raycast import MeshRaycaster
 from touch_bridge.server import WEB_ROOT, TouchServer
@@ -72,12 +72,8 @@ def rest(server, model):
 
 @pytest.fixture(scope="module")
 def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        launched = playwright.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
+    with chromium() as launched:
         yield launched
-        launched.close()
 
 
 @pytest.fixture

@@ -9,8 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from browser_helpers import (CHROMIUM_ARGS, PageBridge, chromium_path, missing_reason, open_page, snapshot, wait_for,
-                             wait_frames)
+from browser_helpers import PageBridge, chromium, missing_reason, open_page, snapshot, wait_for, wait_frames
 from page_models import OUTER_R, POOL, VESSEL, WALL, nested_ball
 from touch_bridge.server import WEB_ROOT
 
@@ -31,12 +30,8 @@ def ball():
 
 @pytest.fixture(scope="module")
 def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        launched = playwright.chromium.launch(executable_path=chromium_path(), args=CHROMIUM_ARGS)
+    with chromium() as launched:
         yield launched
-        launched.close()
 
 
 @pytest.fixture
