@@ -220,8 +220,9 @@ def _frames(normals: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 def solve_contact(mesh: fem.VoxelMesh, *, youngs_modulus, poisson_ratio: float, clamped, centre,
-                  radius: float, axis_direction, depth: float, surface=None, rtol: float = 1e-8,
-                  maxiter: int = 2000, max_solves: int = 50) -> ContactSolution:
+                  radius: float, axis_direction, depth: float, surface=None, contact_points=None,
+                  normal: str = "sphere", rtol: float = 1e-8, maxiter: int = 2000,
+                  max_solves: int = 50) -> ContactSolution:
     """Press a rigid frictionless sphere ``depth`` into ``mesh`` along ``axis_direction``.
 
     Parameters
@@ -246,6 +247,17 @@ def solve_contact(mesh: fem.VoxelMesh, *, youngs_modulus, poisson_ratio: float, 
     surface : (n,) bool array_like, optional
         The nodes that may touch the sphere; default :func:`surface_nodes`. Fully clamped nodes
         never do.
+    contact_points : (n, 3) array_like, optional
+        Where each node meets the sphere, metres; default the nodes themselves. A voxel
+        staircase's corners stand up to half a cell proud of the surface it approximates, and a
+        press as deep as a cell then rests on a few corners: pass the nodes moved onto the
+        smooth surface (gap, normal, contact radius and penetration are measured there; the
+        elastic body stays the voxels).
+    normal : {"sphere", "axis"}
+        The direction a contact node is held along: ``"sphere"``, the sphere's normal at the node
+        (what a frictionless sphere pushes along; its pressure then has an outward part ``r / R``
+        across the press); ``"axis"``, the press direction, with the gap measured along it
+        (Hertz's small-slope idealisation: no traction across the press, Johnson's surface field).
     rtol, maxiter : float, int
         Conjugate-gradient tolerance and iteration limit of each solve.
     max_solves : int
@@ -276,16 +288,26 @@ def solve_contact(mesh: fem.VoxelMesh, *, youngs_modulus, poisson_ratio: float, 
     E = fem.element_moduli(mesh, youngs_modulus)
     fem.check_no_rigid_motion(mesh, held)
 
+    points = mesh.nodes if contact_points is None else np.asarray(contact_points, dtype=np.float64)
+    if points.shape != (n, 3) or not np.all(np.isfinite(points)):
+        raise ValueError(f"contact_points must be finite, shape ({n}, 3), got {points.shape}")
+    if normal not in ("sphere", "axis"):
+        raise ValueError(f'normal must be "sphere" or "axis", got {normal!r}')
     c = centre + depth * a
-    offset = mesh.nodes - c
+    offset = points - c
     distance = np.linalg.norm(offset, axis=1)
     candidate = surface & ~held.all(axis=1)
     active = candidate & (distance < radius)
     if not active.any():
         raise ValueError(f"the sphere (radius {radius:g} m, moved {depth:g} m from {centre.tolist()}) overlaps "
                          "no surface node: start it touching the surface (touching_centre) or press deeper")
-    normals = offset / np.where(distance > 0, distance, 1.0)[:, None]
-    gap = radius - distance  # how far each node must move out along its normal to reach the surface
+    if normal == "sphere":
+        normals = offset / np.where(distance > 0, distance, 1.0)[:, None]
+        gap = radius - distance  # how far each node must move out along its normal to reach the surface
+    else:
+        ahead = offset @ a
+        normals = np.broadcast_to(a, (n, 3))
+        gap = np.sqrt(np.maximum(radius**2 - (distance**2 - ahead**2), 0.0)) - ahead
 
     K = fem.assemble(mesh, youngs_modulus=E, poisson_ratio=poisson_ratio)
     modes = fem.rigid_modes(mesh.nodes)
@@ -321,7 +343,7 @@ def solve_contact(mesh: fem.VoxelMesh, *, youngs_modulus, poisson_ratio: float, 
 
     displacement = u.reshape(n, 3)
     reaction = (normal_reaction[index, None] * directions).sum(axis=0)
-    inside = radius - np.linalg.norm(mesh.nodes + displacement - c, axis=1)
+    inside = radius - np.linalg.norm(points + displacement - c, axis=1)
     free = candidate & ~active
     lateral = offset[index] - np.outer(offset[index] @ a, a)
     area = float(nodal_areas(mesh, a)[index].sum())

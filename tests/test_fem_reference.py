@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import scipy.sparse.linalg as sla
 
+import fem_contact as fc
 import fem_reference as fem
 
 MM = 1e-3
@@ -299,3 +300,185 @@ def test_soft_beam_1mm_and_coarsened():
     EI_L3 = 20e3 * (20 * MM) ** 4 / 12 / (100 * MM) ** 3
     assert 3 * EI_L3 < k["fine"] < 12 * EI_L3
     assert k["coarse"] == pytest.approx(k["fine"], rel=0.10)
+
+
+# --- 7. graded grids ------------------------------------------------------------------------------
+
+def test_box_stiffnesses_are_hex_stiffness_for_any_box():
+    rng = np.random.default_rng(11)
+    sizes = rng.uniform(0.2, 4.0, size=(5, 3)) * MM
+    R = _random_rotation(rng)
+    many = fem.box_stiffnesses(sizes, 0.45, R)
+    for size, k in zip(sizes, many):
+        np.testing.assert_allclose(k, fem.hex_stiffness(size, 0.45, R), rtol=0, atol=1e-12 * np.abs(k).max())
+
+
+def test_graded_mesh_with_even_edges_is_the_voxel_mesh():
+    mask = np.ones((4, 3, 2), dtype=bool)
+    mask[0, 0, 0] = False
+    spacing = np.array([1.0, 2.0, 1.5]) * MM
+    voxels = fem.voxel_mesh(mask, spacing)
+    edges = [(np.arange(n + 1) - 0.5) * s for n, s in zip(mask.shape, spacing)]
+    graded = fem.graded_mesh(edges, mask=mask)
+    np.testing.assert_allclose(graded.nodes, voxels.nodes, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(graded.hexes, voxels.hexes)
+    np.testing.assert_allclose(graded.origin, voxels.origin, rtol=0, atol=1e-15)
+    a = fem.assemble(voxels, youngs_modulus=5e3, poisson_ratio=0.3)
+    b = fem.assemble(graded, youngs_modulus=5e3, poisson_ratio=0.3)
+    assert abs(a - b).max() <= 1e-10 * abs(a).max()
+
+
+def test_graded_uniaxial_stretch_is_exact():
+    # uniform strain is in the span of trilinear boxes of any sizes: the graded bar is exact too
+    rng = np.random.default_rng(5)
+    E, nu, d = 12e3, 0.3, 0.05 * MM
+    edges = [np.concatenate([[0.0], np.cumsum(rng.uniform(0.3, 3.0, n))]) * MM for n in (9, 3, 4)]
+    mesh = fem.graded_mesh(edges, origin=[0.01, 0.0, -0.02])
+    c = mesh.corners
+    clamped = np.zeros((len(c), 3), dtype=bool)
+    clamped[c[:, 0] == 0, 0] = True
+    clamped[(c[:, 0] == 0) & (c[:, 1] == 0) & (c[:, 2] == 0)] = True
+    clamped[(c[:, 0] == 0) & (c[:, 1] == c[:, 1].max()) & (c[:, 2] == 0), 2] = True
+    prescribed = np.zeros_like(clamped)
+    prescribed[c[:, 0] == c[:, 0].max(), 0] = True
+    sol = fem.solve(mesh, youngs_modulus=E, poisson_ratio=nu, clamped=clamped, prescribed=prescribed,
+                    displacement=[d, 0, 0])
+    length, area = edges[0][-1], edges[1][-1] * edges[2][-1]
+    assert sol.reaction[0] == pytest.approx(E * area * d / length, rel=1e-6)
+    x = mesh.nodes - mesh.nodes[(c == 0).all(axis=1)][0]
+    exact = -nu * d / length * x
+    exact[:, 0] = d / length * x[:, 0]
+    np.testing.assert_allclose(sol.displacement, exact, rtol=0, atol=1e-6 * d)
+
+
+def test_bad_graded_mesh_input():
+    with pytest.raises(ValueError, match="strictly increasing"):
+        fem.graded_mesh([[0, 1, 1], [0, 1], [0, 1]])
+    with pytest.raises(ValueError, match="three"):
+        fem.graded_mesh([[0, 1], [0, 1]])
+    with pytest.raises(ValueError, match="grid's shape"):
+        fem.graded_mesh([[0, 1, 2], [0, 1], [0, 1]], mask=np.ones((1, 1, 1), dtype=bool))
+
+
+# --- 8. frictionless contact of a rigid sphere ----------------------------------------------------
+
+def _pressed_block(shape, *, quarter: bool = False):
+    """A block of 1 mm voxels on [0, X] x [0, Y] x [0, Z] mm, bottom clamped, to be pressed at the
+    top centre; ``quarter``: only x, y >= the centre, with rollers on the two cut planes."""
+    X, Y, Z = shape
+    if quarter:
+        mesh = fem.voxel_mesh(np.ones((X // 2, Y // 2, Z), dtype=bool), MM,
+                              origin=np.array([X / 2 + 0.5, Y / 2 + 0.5, 0.5]) * MM)
+    else:
+        mesh = fem.voxel_mesh(np.ones(shape, dtype=bool), MM, origin=np.full(3, 0.5 * MM))
+    clamped = np.zeros((len(mesh.nodes), 3), dtype=bool)
+    clamped[mesh.corners[:, 2] == 0] = True
+    if quarter:
+        clamped[mesh.corners[:, 0] == 0, 0] = True
+        clamped[mesh.corners[:, 1] == 0, 1] = True
+    return mesh, clamped, np.array([X / 2, Y / 2, Z]) * MM
+
+
+def _press(mesh, clamped, point, *, radius=4 * MM, depth=0.8 * MM, **options):
+    options = dict(youngs_modulus=18e3, poisson_ratio=0.45, rtol=1e-10) | options
+    return fc.solve_contact(mesh, clamped=clamped, centre=point + [0, 0, radius], radius=radius,
+                            axis_direction=[0, 0, -1], depth=depth, **options)
+
+
+def test_contact_on_a_quarter_with_rollers_is_the_whole_block():
+    full = _press(*_pressed_block((12, 12, 6)))
+    mesh, clamped, point = _pressed_block((12, 12, 6), quarter=True)
+    quarter = _press(mesh, clamped, point)
+    assert 4 * quarter.force == pytest.approx(full.force, rel=1e-6)
+    assert full.reaction[:2] == pytest.approx([0, 0], abs=1e-6 * full.force)
+    copies = np.where(mesh.corners[:, 0] == 0, 1, 2) * np.where(mesh.corners[:, 1] == 0, 1, 2)
+    assert copies[quarter.active].sum() == full.active_count
+    assert quarter.contact_radius == pytest.approx(full.contact_radius, rel=1e-12)
+    assert 4 * quarter.contact_area == pytest.approx(full.contact_area, rel=1e-12)
+
+
+def test_contact_reactions_are_normal_compressive_and_balanced():
+    mesh, clamped, point = _pressed_block((12, 12, 6))
+    radius, depth = 4 * MM, 0.8 * MM
+    sol = _press(mesh, clamped, point, radius=radius, depth=depth)
+    f = (fem.assemble(mesh, youngs_modulus=18e3, poisson_ratio=0.45) @ sol.displacement.ravel()).reshape(-1, 3)
+    centre = point + [0, 0, radius - depth]
+    normals = (mesh.nodes - centre) / np.linalg.norm(mesh.nodes - centre, axis=1, keepdims=True)
+    scale = sol.normal_reaction.max()
+    active = sol.active
+    # frictionless: the force at a contact node is along the sphere's normal, pushing (no adhesion)
+    tangential = f[active] - sol.normal_reaction[active, None] * normals[active]
+    assert np.abs(tangential).max() <= 1e-6 * scale
+    assert sol.normal_reaction[active].min() > 0
+    np.testing.assert_allclose(sol.normal_reaction[active], np.einsum("ij,ij->i", f[active], normals[active]),
+                               rtol=1e-12, atol=1e-12 * scale)
+    # every other unclamped node is traction-free; the clamps hold what the sphere pushes
+    free = ~active & ~clamped.any(axis=1)
+    assert np.abs(f[free]).max() <= 1e-6 * scale
+    np.testing.assert_allclose(f[clamped.all(axis=1)].sum(axis=0), -sol.reaction, rtol=0, atol=1e-6 * sol.force)
+    # the rim the sphere overlaps at first was released (at least one more solve), nothing pulls
+    # and nothing free sits inside the sphere; the contact nodes lie on its surface
+    overlapped = fc.surface_nodes(mesh) & (np.linalg.norm(mesh.nodes - centre, axis=1) < radius)
+    assert sol.solves >= 2 and sol.active_count < overlapped.sum() and not (active & ~overlapped).any()
+    assert sol.max_penetration <= 1e-3 * depth
+    # (n . u = gap exactly, so a contact node sits at sqrt(R^2 + slide^2) from the centre: on
+    # the sphere but for the linearisation's second-order lift, 1.5 um here)
+    u = sol.displacement[active]
+    slide = u - np.einsum("ij,ij->i", u, normals[active])[:, None] * normals[active]
+    moved = np.linalg.norm(mesh.nodes[active] + u - centre, axis=1)
+    np.testing.assert_allclose(moved, np.sqrt(radius**2 + np.einsum("ij,ij->i", slide, slide)), rtol=1e-9)
+    # the contact nodes slide: across the press they move, as no-slip ones would not
+    lateral = np.hypot(*sol.displacement[active, :2].T)
+    off_axis = np.hypot(*(mesh.nodes[active, :2] - point[:2]).T) > 0.5 * MM
+    assert lateral[off_axis].min() > 1e-3 * depth
+
+
+def test_contact_force_is_linear_in_the_modulus():
+    block = _pressed_block((12, 12, 6), quarter=True)
+    soft, stiff = _press(*block), _press(*block, youngs_modulus=2 * 18e3)
+    assert stiff.force == pytest.approx(2 * soft.force, rel=1e-8)
+    np.testing.assert_array_equal(stiff.active, soft.active)
+
+
+def test_touching_centre_on_a_face_and_a_bump():
+    mesh, _, point = _pressed_block((12, 12, 6))
+    top = mesh.nodes[mesh.corners[:, 2] == mesh.corners[:, 2].max()]
+    down = np.array([0.0, 0.0, -1.0])
+    np.testing.assert_allclose(fc.touching_centre(top, point, 2 * down, 3 * MM), point + [0, 0, 3 * MM],
+                               rtol=0, atol=1e-15)
+    bump = np.vstack([top, point + [1 * MM, 0, 0.4 * MM]])          # a point standing proud
+    centre = fc.touching_centre(bump, point, down, 3 * MM)
+    assert np.linalg.norm(bump - centre, axis=1).min() == pytest.approx(3 * MM, rel=1e-12)
+    assert centre[2] > point[2] + 3 * MM
+
+
+def test_bad_contact_input():
+    mesh, clamped, point = _pressed_block((6, 6, 3))
+    good = dict(youngs_modulus=18e3, poisson_ratio=0.45, clamped=clamped, centre=point + [0, 0, 2 * MM],
+                radius=2 * MM, axis_direction=[0, 0, -1], depth=0.5 * MM)
+
+    def refused(match, **change):
+        with pytest.raises(ValueError, match=match):
+            fc.solve_contact(mesh, **(good | change))
+
+    for radius in (0.0, -MM, np.nan, np.inf):
+        refused("radius must be positive", radius=radius)
+    for depth in (0.0, -MM, np.nan):
+        refused("depth must be positive", depth=depth)
+    refused("axis_direction must be a finite, non-zero", axis_direction=[0, 0, 0])
+    refused("axis_direction must be", axis_direction=[0, 1])
+    refused("centre must be", centre=[0.0, np.nan, 0.0])
+    refused("overlaps no surface node", centre=point + [0, 0, 5 * MM])
+    refused("overlaps no surface node", centre=point + [0, 0, 2 * MM], surface=np.zeros(len(mesh.nodes), dtype=bool))
+    refused("surface must be a boolean", surface=np.ones(len(mesh.nodes)))
+    refused("contact_points must be", contact_points=mesh.nodes[:-1])
+    refused("normal must be", normal="vertical")
+    refused("nothing is clamped", clamped=np.zeros(len(mesh.nodes), dtype=bool))
+    refused("poisson_ratio", poisson_ratio=0.5)
+    on_axis = clamped.copy()
+    on_axis[np.argmin(np.linalg.norm(mesh.nodes - point, axis=1)), 2] = True   # held along the push
+    refused("clamped along axes", clamped=on_axis)
+    with pytest.raises(ValueError, match="direction must be"):
+        fc.touching_centre(mesh.nodes, point, [0, 0, 0], MM)
+    with pytest.raises(ValueError, match="nothing to touch"):
+        fc.touching_centre(mesh.nodes, point + [1.0, 0, 0], [0, 0, -1], MM)
