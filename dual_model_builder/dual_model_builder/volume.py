@@ -49,6 +49,7 @@ __all__ = [
     "default_min_component_voxels",
     "keep_components",
     "load_volume",
+    "read_raw",
 ]
 
 DEFAULT_MAX_VOXELS = 512 * 512 * 1024
@@ -872,6 +873,39 @@ def _foreground(path: Path, raw: _Raw, labels: Sequence[int] | None) -> tuple[np
 
 # ----------------------------------------------------------------------------- public
 
+def read_raw(path: str | Path, *, spacing: Sequence[float] | None = None,
+             max_voxels: int = DEFAULT_MAX_VOXELS) -> _Raw:
+    """A volume file as stored -- ``.zyx`` (Z, Y, X[, layer]) array, ``.spacing_mm``, ``.origin_mm``,
+    ``.direction`` (LPS), ``.report`` -- with the checks of :func:`load_volume` before any label
+    logic (``dual_model_builder.image`` reads intensity images through it)."""
+    path = Path(path)
+    if isinstance(max_voxels, bool) or not isinstance(max_voxels, (int, np.integer)) or max_voxels < 1:
+        raise ValueError(f"max_voxels must be a positive integer, got {max_voxels!r}")
+    if not path.exists():
+        raise ValueError(f"{path}: file not found")
+    if not (path.is_file() or path.is_dir()):
+        # A FIFO or device would block (or never end) the header reads below.
+        raise ValueError(f"{path}: not a regular file or a folder")
+    fmt = _format_of(path)
+    if fmt == "nifti":
+        raw = _read_nifti(path, max_voxels)
+    elif fmt in ("nrrd", "metaimage"):
+        raw = _read_itk_file(path, fmt, max_voxels)
+    elif fmt == "dicom":
+        raw = _read_dicom(path, max_voxels)
+    else:
+        raw = _read_numpy(path, fmt, spacing, max_voxels)
+    if spacing is not None and fmt not in ("npy", "npz"):
+        raw.report.setdefault("notes", []).append(
+            f"header spacing {raw.spacing_mm.tolist()} mm overridden by the spacing argument")
+        raw.spacing_mm = _check_spacing(path, spacing, "given")
+    raw.spacing_mm = _check_spacing(path, raw.spacing_mm, "header")
+    if not np.all(np.isfinite(raw.origin_mm)) or not np.all(np.isfinite(raw.direction)) \
+            or abs(np.linalg.det(raw.direction)) < 1e-6:
+        raise ValueError(f"{path}: header origin/direction is not finite or the direction is singular")
+    return raw
+
+
 def load_volume(path: str | Path, *, labels: Sequence[int] | int | None = None,
                 spacing: Sequence[float] | None = None, max_voxels: int = DEFAULT_MAX_VOXELS,
                 min_component_voxels: int | None = None) -> Volume:
@@ -915,36 +949,11 @@ def load_volume(path: str | Path, *, labels: Sequence[int] | int | None = None,
         not chosen.
     """
     path = Path(path)
-    if isinstance(max_voxels, bool) or not isinstance(max_voxels, (int, np.integer)) or max_voxels < 1:
-        raise ValueError(f"max_voxels must be a positive integer, got {max_voxels!r}")
     if min_component_voxels is not None and (isinstance(min_component_voxels, bool) or not isinstance(
             min_component_voxels, (int, np.integer)) or min_component_voxels < 0):
         raise ValueError(f"min_component_voxels must be an integer >= 0 or None, got {min_component_voxels!r}")
-    if not path.exists():
-        raise ValueError(f"{path}: file not found")
-    if not (path.is_file() or path.is_dir()):
-        # A FIFO or device would block (or never end) the header reads below.
-        raise ValueError(f"{path}: not a regular file or a folder")
-    fmt = _format_of(path)
-    if fmt == "nifti":
-        raw = _read_nifti(path, max_voxels)
-    elif fmt in ("nrrd", "metaimage"):
-        raw = _read_itk_file(path, fmt, max_voxels)
-    elif fmt == "dicom":
-        raw = _read_dicom(path, max_voxels)
-    else:
-        raw = _read_numpy(path, fmt, spacing, max_voxels)
-
+    raw = read_raw(path, spacing=spacing, max_voxels=max_voxels)
     spacing_mm = raw.spacing_mm
-    if spacing is not None and fmt not in ("npy", "npz"):
-        spacing_mm = _check_spacing(path, spacing, "given")
-        raw.report.setdefault("notes", []).append(
-            f"header spacing {raw.spacing_mm.tolist()} mm overridden by the spacing argument")
-    spacing_mm = _check_spacing(path, spacing_mm, "header")
-    if not np.all(np.isfinite(raw.origin_mm)) or not np.all(np.isfinite(raw.direction)) \
-            or abs(np.linalg.det(raw.direction)) < 1e-6:
-        raise ValueError(f"{path}: header origin/direction is not finite or the direction is singular")
-
     mask_zyx, chosen = _foreground(path, raw, labels)
     box_zyx = _bounding_box(mask_zyx)
     if box_zyx is None:
