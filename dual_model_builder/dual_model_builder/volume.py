@@ -875,9 +875,8 @@ def _foreground(path: Path, raw: _Raw, labels: Sequence[int] | None) -> tuple[np
 
 def read_raw(path: str | Path, *, spacing: Sequence[float] | None = None,
              max_voxels: int = DEFAULT_MAX_VOXELS) -> _Raw:
-    """A volume file as stored -- ``.zyx`` (Z, Y, X[, layer]) array, ``.spacing_mm``, ``.origin_mm``,
-    ``.direction`` (LPS), ``.report`` -- with the checks of :func:`load_volume` before any label
-    logic (``dual_model_builder.image`` reads intensity images through it)."""
+    """A file as stored (``.zyx`` (Z, Y, X[, layer]), ``.spacing_mm``, ``.origin_mm``, ``.direction`` LPS,
+    ``.report``), checked as :func:`load_volume` checks it before its labels (``image`` reads through it)."""
     path = Path(path)
     if isinstance(max_voxels, bool) or not isinstance(max_voxels, (int, np.integer)) or max_voxels < 1:
         raise ValueError(f"max_voxels must be a positive integer, got {max_voxels!r}")
@@ -953,7 +952,6 @@ def load_volume(path: str | Path, *, labels: Sequence[int] | int | None = None,
             min_component_voxels, (int, np.integer)) or min_component_voxels < 0):
         raise ValueError(f"min_component_voxels must be an integer >= 0 or None, got {min_component_voxels!r}")
     raw = read_raw(path, spacing=spacing, max_voxels=max_voxels)
-    spacing_mm = raw.spacing_mm
     mask_zyx, chosen = _foreground(path, raw, labels)
     box_zyx = _bounding_box(mask_zyx)
     if box_zyx is None:
@@ -980,7 +978,7 @@ def load_volume(path: str | Path, *, labels: Sequence[int] | int | None = None,
     report.update({
         "frame": "LPS",
         "shape": [int(n) for n in mask.shape],
-        "spacing_mm": [float(v) for v in spacing_mm],
+        "spacing_mm": [float(v) for v in raw.spacing_mm],
         "labels_chosen": [int(v) for v in chosen],
         "foreground_voxels_read": foreground,
         "foreground_voxels": foreground - sum(components["dropped_sizes"]),
@@ -990,6 +988,6 @@ def load_volume(path: str | Path, *, labels: Sequence[int] | int | None = None,
         report.setdefault("notes", []).append(
             f"labels {list(chosen)} do not fit 32-bit integers: the label map is not kept")
     report["labels_present"] = {int(k): int(v) for k, v in sorted(report["labels_present"].items())}
-    return Volume(mask=mask, spacing=spacing_mm / 1000.0, origin=raw.origin_mm / 1000.0,
+    return Volume(mask=mask, spacing=raw.spacing_mm / 1000.0, origin=raw.origin_mm / 1000.0,
                   direction=raw.direction, source=str(path), labels=chosen, report=report,
                   label_map=label_map, structures=structures)
