@@ -108,6 +108,21 @@ def test_the_session_keyframe_holds_its_touch_points_and_pins_and_continues_bitw
         assert np.array_equal(frame.positions, fresh.positions)
 
 
+def test_the_keyframe_payload_is_an_npz_that_numpy_reads():
+    arrays = {"x": np.random.default_rng(0).random((5, 3)), "empty": np.zeros((0, 3)), "scalar": np.float64(3.5),
+              "text": np.frombuffer(b'{"a": 1}', dtype=np.uint8), "fortran": np.asfortranarray(np.eye(3)[:, :2]),
+              "ints": np.arange(4), "flags": np.array([[True, False]])}
+    msg = codecs.keyframe_to_msg(arrays, model_version=1, step=2)
+    with np.load(io.BytesIO(bytes(msg.data)), allow_pickle=False) as archive:
+        assert sorted(archive.files) == sorted(arrays)
+        for name, value in arrays.items():
+            got = archive[name]
+            assert got.dtype == np.asarray(value).dtype and got.shape == np.shape(value)
+            assert np.array_equal(got, value), name
+    with pytest.raises(ValueError, match="objects"):
+        codecs.keyframe_to_msg({"o": np.array([None])}, model_version=1, step=2)
+
+
 def _keyframe_msg(step: int = 3) -> UInt8MultiArray:
     sim = Simulation(small_model(0), SolverParams())
     _touched(sim)
@@ -338,7 +353,8 @@ def _times(path: Path) -> tuple[int, int, list[int]]:
 
 def test_a_file_cut_in_the_middle_replays_and_spans_the_new_model(late, tmp_path):
     start, end, keyframes = _times(late["path"])
-    swap = next(p.log_time for p in index_recording(late["path"]).keyframes if p.model_version == late["second"].version)
+    swap = next(p.log_time for p in index_recording(late["path"]).keyframes
+                if p.model_version == late["second"].version)
     cut_start = (keyframes[1] + keyframes[2]) // 2          # between two keyframes, mid-drag
     cut_end = swap + (end - swap) * 2 // 3                  # past the new model version
     cut = tmp_path / "cut.mcap"

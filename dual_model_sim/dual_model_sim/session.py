@@ -41,7 +41,6 @@ from msgs_py.values import BEGIN, CLICK, END, KEEP_ALIVE, MOVE, PIN, UNPIN, Touc
 from . import materials
 from .keyframes import Keyframe, SessionState
 from .params import SolverParams
-from .snapshot import Snapshot
 from .solver import TouchState
 
 __all__ = ["MAX_PINS_FILE_BYTES", "PINS_FORMAT", "PIN_WRITE_INTERVAL_S", "Frame", "PinsFile", "SimSession",
@@ -87,7 +86,7 @@ class SimulationLike(Protocol):
     def set_params(self, params: SolverParams) -> None: ...
     def step(self) -> Any: ...
     def forces(self) -> Mapping[str, np.ndarray]: ...
-    def snapshot(self) -> Snapshot: ...
+    def snapshot(self) -> Any: ...  # dual_model_sim.snapshot.Snapshot
 
 
 class Frame(NamedTuple):
@@ -782,14 +781,11 @@ class SimSession:
                            f"kept pin(s) {kept or 'none'}, dropped pin(s) {dropped or 'none'} "
                            f"(their particles are gone)")
 
-    # ------------------------------------------------------------------ keyframes (the step's thread)
-
     def keyframe(self) -> Keyframe:
-        """The state after the last step (:mod:`dual_model_sim.keyframes`); ValueError before one."""
+        """The state after the last step (:mod:`dual_model_sim.keyframes`; the step's thread)."""
         if self._sim is None or self._step_index == 0:
             raise ValueError("sim session: no step yet, so no keyframe")
-        # the lists' arrays are replaced, never written to: a shallow copy holds still
-        points = {tid: (rest, target) for tid, (rest, target) in self._touch_points.items()}
+        points = {tid: tuple(pair) for tid, pair in self._touch_points.items()}  # its arrays are never written to
         return Keyframe(self._sim.snapshot(), SessionState(self._step_index - 1, self._version, self.threads,
                                                            points, tuple(sorted(self._sim_pins))))
 

@@ -221,7 +221,7 @@ class SimNode(Node):
         # A stand-in simulation (tests) has no snapshot to make keyframes of.
         self._keyframes = keyframes.KeyframeClock(values["keyframe_period_s"]) if real_solver else None
         self._keyframe_pub = self.create_publisher(UInt8MultiArray, names.KEYFRAME, qos.KEYFRAME)
-        self._keyframes_published = 0
+        self._keyframes_published, self._keyframe_cpu_s = 0, 0.0
         self._force_pubs: dict[str, Any] = {}
         self._declared_force_ids = set(values["force_touch_ids"])
         self._force_live: set[str] = set()
@@ -399,10 +399,12 @@ class SimNode(Node):
     def _publish_keyframe(self, frame: Frame) -> None:
         if self._keyframes is None or not self._keyframes.due(new_model=keyframes.makes_model(frame.applied)):
             return
+        cpu = time.thread_time()
         keyframe = self.session.keyframe()
         self._keyframe_pub.publish(codecs.keyframe_to_msg(keyframes.keyframe_to_arrays(keyframe),
                                                           model_version=keyframe.model_version, step=keyframe.step))
         self._keyframes_published += 1
+        self._keyframe_cpu_s += time.thread_time() - cpu
 
     def _force_publisher(self, touch_id: str) -> Any:
         publisher = self._force_pubs.get(touch_id)
@@ -441,6 +443,7 @@ class SimNode(Node):
             "step_clock": self._step_clock,
             "skipped_frames": self._pacer.skipped if self._pacer is not None else 0,
             "keyframes_published": self._keyframes_published,
+            "keyframe_cpu_ms_mean": 1e3 * self._keyframe_cpu_s / max(1, self._keyframes_published),
             **self.session.stats(),
             "bad_input_total": self._bad.total,
             **{f"bad_input.{kind}": count for kind, count in sorted(self._bad.counts.items())},

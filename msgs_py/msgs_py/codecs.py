@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import array
 import io
+import struct
 import zipfile
 import zlib
 from collections.abc import Mapping
@@ -178,15 +179,48 @@ def keyframe_to_msg(arrays: Mapping[str, np.ndarray], *, model_version: int, ste
     model_version = _check_version(model_version)
     if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
         raise ValueError(f"keyframe: step must be an integer >= 0, got {step!r}")
-    buffer = io.BytesIO()
-    np.savez(buffer, **{name: np.asarray(value) for name, value in arrays.items()})
-    payload = buffer.getbuffer()
+    payload = _npz_bytes(arrays)
     msg = UInt8MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=f"{KEYFRAME_LABEL}:{model_version}:{int(step)}",
                                           size=len(payload), stride=len(payload))]
     msg.layout.data_offset = 0
     msg.data = _byte_array(np.frombuffer(payload, dtype=np.uint8))
     return msg
+
+
+def _npy_header(array: np.ndarray) -> bytes:
+    """The ``.npy`` format 1.0 header of a C-contiguous ``array`` (padded to 64 bytes, as numpy's)."""
+    text = repr(np.lib.format.header_data_from_array_1_0(array))
+    text += " " * (-(10 + len(text) + 1) % 64) + "\n"
+    return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(text)) + text.encode("latin1")
+
+
+def _npz_bytes(arrays: Mapping[str, np.ndarray]) -> memoryview:
+    """An uncompressed ``.npz`` (a zip of stored ``<name>.npy`` members) of plain arrays.
+
+    What ``numpy.savez`` writes, ~5x faster: its ``zipfile`` costs ~0.1 ms per member, and a
+    keyframe has ~30 arrays and leaves the sim's step every second (date 1980-01-01, no extras).
+    """
+    out, central = io.BytesIO(), []
+    for name, value in arrays.items():
+        array = np.asarray(value)
+        if array.dtype.hasobject:
+            raise ValueError(f"keyframe: array {name!r} holds Python objects")
+        if not array.flags.c_contiguous:
+            array = array.copy(order="C")
+        header, member = _npy_header(array), f"{name}.npy".encode()
+        data = array.reshape(-1).view(np.uint8)  # the bytes, no copy
+        size, crc = len(header) + data.size, zlib.crc32(data, zlib.crc32(header))
+        offset = out.tell()
+        out.write(struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, 0, 0, 0x21, crc, size, size, len(member), 0))
+        out.write(member + header)
+        out.write(data)
+        central.append(struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, 0, 0, 0x21, crc, size, size,
+                                   len(member), 0, 0, 0, 0, 0, offset) + member)
+    start = out.tell()
+    out.write(b"".join(central))
+    out.write(struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, len(central), len(central), out.tell() - start, start, 0))
+    return out.getbuffer()
 
 
 def keyframe_label_from_msg(msg: UInt8MultiArray) -> tuple[int, int]:

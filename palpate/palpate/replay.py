@@ -142,16 +142,8 @@ def run_replay(plan: ReplayPlan, *, on_frame: OnFrame | None = None) -> ReplayRe
     result = ReplayResult(truncated=index.truncated, start_step=start.step, from_keyframe=start.keyframe,
                           start_s=index.seconds(start.log_time))
     comparer = _Comparer(result, plan.began)
-    sim: Simulation | None = None
-    model: DualModel | None = None
-    if plan.keyframe is not None:
-        model = index.model(plan.keyframe.model_version)
-        snapshot = plan.keyframe.snapshot
-        sim = Simulation(model, snapshot.params, threads=max(0, plan.keyframe.session.threads))
-        try:
-            sim.restore(snapshot)
-        except ValueError as error:
-            raise ValueError(f"keyframe of step {start.step}: {error}") from None
+    sim: Simulation | None = plan.simulation
+    model: DualModel | None = None if plan.keyframe is None else index.model(plan.keyframe.model_version)
     expected = start.step + 1 if start.keyframe else start.step  # the next record to step
     started = False
     report: dict[str, Any] = {}

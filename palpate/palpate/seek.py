@@ -27,6 +27,7 @@ from rclpy.serialization import deserialize_message
 from std_msgs.msg import String, UInt8MultiArray
 
 from dual_model_sim.keyframes import Keyframe, keyframe_from_arrays
+from dual_model_sim.solver import Simulation
 from msgs_py import codecs, names
 from msgs_py.model_file import DualModel
 
@@ -244,11 +245,12 @@ def _applied(path: Path, *, starting_at: int | None = None) -> Iterator[tuple[Me
 @dataclass
 class ReplayPlan:
     """A replay ready to run: the recording's index, its start and, for a keyframe start,
-    the keyframe (decoded and checked against its model)."""
+    the keyframe and the simulation restored from it (which the replay steps: run a plan once)."""
 
     index: RecordingIndex
     start: StartPoint
     keyframe: Keyframe | None
+    simulation: Simulation | None
     began: float  # time.perf_counter() when planning began
 
 
@@ -258,7 +260,16 @@ def plan_replay(path: str | Path, *, from_s: float | None = None, from_step: int
     began = time.perf_counter()
     index = index_recording(path)
     start = index.choose(from_s=from_s, from_step=from_step)
-    keyframe = index.keyframe(start) if start.keyframe else None
-    if keyframe is None:
+    if not start.keyframe:
         index.model(start.model_version)  # fails now, not mid-replay
-    return ReplayPlan(index, start, keyframe, began)
+        return ReplayPlan(index, start, None, None, began)
+    keyframe = index.keyframe(start)
+    snapshot = keyframe.snapshot
+    try:
+        simulation = Simulation(index.model(keyframe.model_version), snapshot.params,
+                                threads=max(0, keyframe.session.threads))
+        simulation.restore(snapshot)
+    except ValueError as error:
+        raise ValueError(f"keyframe of step {start.step} ({index.seconds(start.log_time):.2f} s into {index.path}) "
+                         f"does not restore: {error}") from None
+    return ReplayPlan(index, start, keyframe, simulation, began)
