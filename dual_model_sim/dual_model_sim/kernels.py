@@ -22,23 +22,15 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
+from .contact_kernels import _probe_poses, _project_contacts
+from .quat_kernels import quat_matrix as _quat_matrix
+
 #: False in this module; True in the parallel twins (:data:`parallel`), whose scatters run
 #: in the blocks of a :class:`Partition` (a compile-time constant: the serial kernels
 #: carry none of the blocks' tests).
 _TWIN = False
 
 # --------------------------------------------------------------------------- quaternions
-
-
-@njit(cache=True, inline="always")
-def _quat_matrix(qx: float, qy: float, qz: float, qw: float):
-    """Rotation matrix of a unit quaternion as 9 scalars (row major).
-
-    Exact identity for (0, 0, 0, 1), so the rest pose stays a bitwise fixed point.
-    """
-    return (1.0 - 2.0 * (qy * qy + qz * qz), 2.0 * (qx * qy - qz * qw), 2.0 * (qx * qz + qy * qw),
-            2.0 * (qx * qy + qz * qw), 1.0 - 2.0 * (qx * qx + qz * qz), 2.0 * (qy * qz - qx * qw),
-            2.0 * (qx * qz - qy * qw), 2.0 * (qy * qz + qx * qw), 1.0 - 2.0 * (qx * qx + qy * qy))
 
 
 @njit(cache=True, inline="always")
@@ -211,7 +203,7 @@ def _match_groups(terms: np.ndarray, mass: np.ndarray, moments: np.ndarray, cent
                   group_mass: np.ndarray, q_in: np.ndarray, rotation_iterations: int,
                   have_rot: bool, q_out: np.ndarray, rot: np.ndarray, centroid_out: np.ndarray,
                   terms_out: np.ndarray, goal_sum: np.ndarray, split: Partition,
-                  frame_out: np.ndarray, group_weight=None) -> None:
+                  frame_out: np.ndarray, group_weight=None, volume=None) -> None:
     """Generalised shape matching (Müller & Chentanez 2011) of every group.
 
     A_i = Σ_j [m_j Q_j C_j + m_j (x_j - c_i)(x̄_j - c̄_i)ᵀ] over the group's members j,
@@ -237,10 +229,22 @@ def _match_groups(terms: np.ndarray, mass: np.ndarray, moments: np.ndarray, cent
     ``group_weight`` (P,), optional: group i's stiffness per unit member mass k_i (s⁻²);
     its goals are added as k_i g_ij (the weighted sum the particle update divides by
     Σ_i k_i).  Omitted: every group weighs 1 (a separate compiled variant, no cost).
+
+    ``volume`` (:class:`Volume`), optional: the Poisson term.  Group i's volumetric strain
+    e_i = tr(R_iᵀ B_i) − base_i with B_i = Σ_j m_j (x_j − s) u_ijᵀ (u_ij = M_i⁻¹ r_j, the
+    regularised rest moment; gathered with A_i), its multiplier relaxes towards K_i e_i,
+    π_i ← π_i + gain_i (K_i e_i − π_i) (``volume.pressure``, updated in place: group i
+    writes only its own), and each member's goal sum gets −π_i R_i u_ij, the force per
+    unit mass of the energy ½ K_i e_i² (the particle update divides it by Σ_i k_i like a
+    goal; it adds no weight).  Then ``frame_out[i]`` (21,) also holds π_i R_i.  Omitted:
+    no volumetric term (ν = 0; a separate compiled variant).
     """
     goal_sum[:] = 0.0
     sx, sy, sz = centre[0], centre[1], centre[2]
     target, left_out, blocks = split.targets, split.left_out, split.blocks
+    if volume is not None:  # bound once, outside the parallel loop: the twin lost writes made
+        # through the tuple's attributes inside it (numba 0.68 parfors)
+        last_dilation, pressure = volume.strain, volume.pressure
     for b in prange(blocks.shape[0] - 1):
         for i in range(blocks[b], blocks[b + 1]):
             start = group_ptr[i]
@@ -249,6 +253,7 @@ def _match_groups(terms: np.ndarray, mass: np.ndarray, moments: np.ndarray, cent
             cy = 0.0
             cz = 0.0
             a00 = a01 = a02 = a10 = a11 = a12 = a20 = a21 = a22 = 0.0
+            b00 = b01 = b02 = b10 = b11 = b12 = b20 = b21 = b22 = 0.0
             for e in range(start, stop):
                 j = group_idx[e]
                 px = terms[j, 9]
@@ -267,6 +272,17 @@ def _match_groups(terms: np.ndarray, mass: np.ndarray, moments: np.ndarray, cent
                 a20 += terms[j, 6] + pz * ox
                 a21 += terms[j, 7] + pz * oy
                 a22 += terms[j, 8] + pz * oz
+                if volume is not None:
+                    ux, uy, uz = volume.u[e, 0], volume.u[e, 1], volume.u[e, 2]
+                    b00 += px * ux
+                    b01 += px * uy
+                    b02 += px * uz
+                    b10 += py * ux
+                    b11 += py * uy
+                    b12 += py * uz
+                    b20 += pz * ux
+                    b21 += pz * uy
+                    b22 += pz * uz
             total = group_mass[i]
             quat = q_out[i]
             for d in range(4):
@@ -294,25 +310,51 @@ def _match_groups(terms: np.ndarray, mass: np.ndarray, moments: np.ndarray, cent
             gx0 *= k
             gy0 *= k
             gz0 *= k
-            for e in range(start, stop):
-                j = target[e]  # the member, or its block's spare row (no branch to mispredict)
-                ox, oy, oz = offsets[e, 0], offsets[e, 1], offsets[e, 2]
-                # c_i first: with contraction each component is three fused multiply-adds
-                goal_sum[j, 0] += gx0 + r00 * ox + r01 * oy + r02 * oz
-                goal_sum[j, 1] += gy0 + r10 * ox + r11 * oy + r12 * oz
-                goal_sum[j, 2] += gz0 + r20 * ox + r21 * oy + r22 * oz
+            if volume is None:
+                for e in range(start, stop):
+                    j = target[e]  # the member, or its block's spare row (no branch to mispredict)
+                    ox, oy, oz = offsets[e, 0], offsets[e, 1], offsets[e, 2]
+                    # c_i first: with contraction each component is three fused multiply-adds
+                    goal_sum[j, 0] += gx0 + r00 * ox + r01 * oy + r02 * oz
+                    goal_sum[j, 1] += gy0 + r10 * ox + r11 * oy + r12 * oz
+                    goal_sum[j, 2] += gz0 + r20 * ox + r21 * oy + r22 * oz
+            else:
+                dilation = (r[0, 0] * b00 + r[0, 1] * b01 + r[0, 2] * b02 + r[1, 0] * b10 + r[1, 1] * b11
+                          + r[1, 2] * b12 + r[2, 0] * b20 + r[2, 1] * b21 + r[2, 2] * b22) - volume.base[i]
+                pi = pressure[i]
+                # the target is K_i e_i plus a damping of e_i's change since the last
+                # iteration (zero once settled): without it the multiplier's lag pumps energy
+                aim = volume.stiffness[i] * (dilation + volume.damping * (dilation - last_dilation[i]))
+                last_dilation[i] = dilation
+                pi += volume.gain[i] * (aim - pi)
+                pressure[i] = pi
+                p00, p01, p02 = pi * r[0, 0], pi * r[0, 1], pi * r[0, 2]
+                p10, p11, p12 = pi * r[1, 0], pi * r[1, 1], pi * r[1, 2]
+                p20, p21, p22 = pi * r[2, 0], pi * r[2, 1], pi * r[2, 2]
+                u = volume.u
+                for e in range(start, stop):
+                    j = target[e]
+                    ox, oy, oz = offsets[e, 0], offsets[e, 1], offsets[e, 2]
+                    ux, uy, uz = u[e, 0], u[e, 1], u[e, 2]
+                    goal_sum[j, 0] += (gx0 + r00 * ox + r01 * oy + r02 * oz) - (p00 * ux + p01 * uy + p02 * uz)
+                    goal_sum[j, 1] += (gy0 + r10 * ox + r11 * oy + r12 * oz) - (p10 * ux + p11 * uy + p12 * uz)
+                    goal_sum[j, 2] += (gz0 + r20 * ox + r21 * oy + r22 * oz) - (p20 * ux + p21 * uy + p22 * uz)
             if left_out[i]:  # a member for _gather_goals
                 f = frame_out[i]
                 f[0], f[1], f[2], f[3], f[4], f[5] = r00, r01, r02, r10, r11, r12
                 f[6], f[7], f[8], f[9], f[10], f[11] = r20, r21, r22, gx0, gy0, gz0
+                if volume is not None:
+                    f[12], f[13], f[14], f[15], f[16], f[17] = p00, p01, p02, p10, p11, p12
+                    f[18], f[19], f[20] = p20, p21, p22
 
 
 @njit(cache=True, fastmath={"contract"})
 def _gather_goals(offsets: np.ndarray, split: Partition, frame: np.ndarray,
-                  goal_sum: np.ndarray) -> None:
+                  goal_sum: np.ndarray, volume=None) -> None:
     """goal_sum[j] = Σ_i k_i (R_i (x̄_j - c̄_i) + c_i) for the members j that
     :func:`_match_groups` left out (``split.columns``): over their entries (i, j) in
-    increasing i, the scatter's order; ``frame`` from :func:`_match_groups`."""
+    increasing i, the scatter's order; ``frame`` from :func:`_match_groups` (with
+    ``volume``, less π_i R_i u_ij as there)."""
     for k in prange(split.columns.shape[0]):
         gx = 0.0
         gy = 0.0
@@ -322,9 +364,15 @@ def _gather_goals(offsets: np.ndarray, split: Partition, frame: np.ndarray,
             e = split.entries[n]
             ox, oy, oz = offsets[e, 0], offsets[e, 1], offsets[e, 2]
             # the scatter's expression: with contraction, three fused multiply-adds each
-            gx += f[9] + f[0] * ox + f[1] * oy + f[2] * oz
-            gy += f[10] + f[3] * ox + f[4] * oy + f[5] * oz
-            gz += f[11] + f[6] * ox + f[7] * oy + f[8] * oz
+            if volume is None:
+                gx += f[9] + f[0] * ox + f[1] * oy + f[2] * oz
+                gy += f[10] + f[3] * ox + f[4] * oy + f[5] * oz
+                gz += f[11] + f[6] * ox + f[7] * oy + f[8] * oz
+            else:
+                ux, uy, uz = volume.u[e, 0], volume.u[e, 1], volume.u[e, 2]
+                gx += (f[9] + f[0] * ox + f[1] * oy + f[2] * oz) - (f[12] * ux + f[13] * uy + f[14] * uz)
+                gy += (f[10] + f[3] * ox + f[4] * oy + f[5] * oz) - (f[15] * ux + f[16] * uy + f[17] * uz)
+                gz += (f[11] + f[6] * ox + f[7] * oy + f[8] * oz) - (f[18] * ux + f[19] * uy + f[20] * uz)
         j = split.columns[k]
         goal_sum[j, 0] = gx
         goal_sum[j, 1] = gy
@@ -539,7 +587,7 @@ class Work(NamedTuple):
     touch_target: np.ndarray  # (P, 3) Σ k·goal of the links on each particle
     centroid: np.ndarray      # (P, 3)
     goal_sum: np.ndarray      # (P + B, 3): B spare rows, one per block of groups.split
-    frame: np.ndarray         # (P, 12) k R | k c of each group ((0, 12): no boundary)
+    frame: np.ndarray         # (P, 21) k R | k c | π R of each group ((0, 21): no boundary)
     q_start: np.ndarray       # (P, 4)
     q_iter: np.ndarray        # (P, 4)
     q_next: np.ndarray        # (P, 4)
@@ -551,8 +599,21 @@ class Work(NamedTuple):
     angular_speed: np.ndarray  # (P,) rad/s after the step
 
 
+class Volume(NamedTuple):
+    """The Poisson term of the groups (see :func:`_match_groups`); absent for ν = 0."""
+
+    u: np.ndarray          # (E, 3) M_i⁻¹ (x̄_j − c̄_i) of each member entry, 1/(kg m)
+    base: np.ndarray       # (P,) tr(M_pos,i M_i⁻¹): the rest value of tr(R_iᵀ B_i)
+    stiffness: np.ndarray  # (P,) K_i, J: the energy ½ K_i e_i²
+    gain: np.ndarray       # (P,) relaxation of π_i per iteration, ω / (1 + K_i S_i)
+    pressure: np.ndarray   # (P,) π_i, J (state: read and written in place)
+    strain: np.ndarray     # (P,) e_i at the last iteration (state)
+    damping: float         # weight of e_i's change since the last iteration in the target
+
+
 @njit(cache=True)
-def _integrate(state: State, groups: Groups, links: Links, settings: Settings, work: Work) -> None:
+def _integrate(state: State, groups: Groups, links: Links, settings: Settings, work: Work,
+               volume=None, contacts=None, probes=None) -> None:
     """``substeps`` sub-steps of ``iterations`` Jacobi iterations each, ``state`` updated in place.
 
     One sub-step: predict; member terms of the predicted state; repeat {group matching
@@ -561,6 +622,11 @@ def _integrate(state: State, groups: Groups, links: Links, settings: Settings, w
     position terms)}; velocities from the motion, damped by ``decay`` and clamped.  The
     same sequence of kernel calls the solver would make one by one, without the Python
     dispatch between them.  Allocates nothing.
+
+    ``volume``: the Poisson term (:class:`Volume`; None for ν = 0).  ``contacts`` and
+    ``probes`` (:mod:`dual_model_sim.contact_kernels`; None without probes): after every
+    particle update the candidate vertices inside a probe are pushed onto its surface, the
+    probes at their pose interpolated over the sub-steps.
     """
     x, v, q, w = state.x, state.v, state.q, state.w
     rest, mass, moments, centre = groups.rest, groups.mass, groups.moments, groups.centre
@@ -575,9 +641,11 @@ def _integrate(state: State, groups: Groups, links: Links, settings: Settings, w
     if not has_links:
         touch_weight[:] = 0.0
         touch_target[:] = 0.0
-    for _ in range(settings.substeps):
+    for sub in range(settings.substeps):
         x_start[:] = x
         q_start[:] = q
+        if probes is not None:
+            _probe_poses(probes, (sub + 1) / settings.substeps)
         _predict(x, v, q, w, settings.gravity, h, x_pred, q_iter)
         _first_iterate(x_pred, rest, settings.inertia_weight, settings.tether_weight, x)
         _member_terms(q_iter, x, mass, moments, centre, work.terms_a)
@@ -589,14 +657,18 @@ def _integrate(state: State, groups: Groups, links: Links, settings: Settings, w
             # from the 2nd iteration on, rot holds the matrices of q_cur (written last time)
             _match_groups(t_cur, mass, moments, centre, group_ptr, group_idx, offsets,
                           group_mass, q_cur, settings.rotation_iterations, it > 0, q_new, rot,
-                          centroid, t_new, goal_sum, groups.split, work.frame, group_weight)
-            _gather_goals(offsets, groups.split, work.frame, goal_sum)
+                          centroid, t_new, goal_sum, groups.split, work.frame, group_weight, volume)
+            _gather_goals(offsets, groups.split, work.frame, goal_sum, volume)
             if has_links:
                 _touch_terms(q_new, links.particle, links.offset, links.target, links.weight,
                              touch_weight, touch_target)
             _project_particles(x_pred, goal_sum, weight_sum, rest, settings.inertia_weight, 1.0,
                                settings.tether_weight, touch_weight, touch_target, mass, centre,
                                x_new, t_new)
+            if contacts is not None:
+                _project_contacts(x_new, q_new, mass, centre, weight_sum, touch_weight,
+                                  settings.inertia_weight, settings.tether_weight, contacts, probes,
+                                  t_new)
             x_cur, x_new = x_new, x_cur
             q_cur, q_new = q_new, q_cur
             t_cur, t_new = t_new, t_cur

@@ -35,6 +35,10 @@ MIN_COMPLIANCE = 1e-12
 #: 290:H2196–H2203, 2006; infarct scar: 55 ± 15 kPa).
 MYOCARDIUM_YOUNGS_MODULUS = 18e3
 
+#: Default Poisson's ratio: soft tissue is nearly incompressible (0.45–0.49; myocardium is
+#: commonly modelled at 0.45–0.49, see docs/simulation.md, "Poisson's ratio").
+DEFAULT_POISSON_RATIO = 0.45
+
 
 @dataclass(frozen=True)
 class ParameterSpec:
@@ -77,6 +81,10 @@ PARAMETER_SPECS: dict[str, ParameterSpec] = {
     "touch_radius": ParameterSpec(
         "m", 0.0, 1.0, "0: a touch ties the touch_particles nearest particles; > 0: it grabs the "
         "material within this radius of the touched point (the same patch at any particle count)"),
+    "poisson_ratio": ParameterSpec(
+        "1", 0.0, 0.49, "Poisson's ratio of the material (default 0.45: soft tissue is nearly "
+        "incompressible); a volumetric term per shape-matching group resists volume change "
+        "(not used with use_compliances)"),
     "tether": ParameterSpec(
         "bool", None, None, "tie every particle to its rest position with a soft spring"),
     "tether_compliance": ParameterSpec(
@@ -121,6 +129,7 @@ class SolverParams:
     iterations: int = _spec_field("iterations", default=4)
     rotation_iterations: int = _spec_field("rotation_iterations", default=1)
     youngs_modulus: float = _spec_field("youngs_modulus", default=MYOCARDIUM_YOUNGS_MODULUS)
+    poisson_ratio: float = _spec_field("poisson_ratio", default=DEFAULT_POISSON_RATIO)
     use_compliances: bool = _spec_field("use_compliances", default=False)
     shape_compliance: float = _spec_field("shape_compliance", default=2e-4)
     damping: float = _spec_field("damping", default=3.0)

@@ -37,7 +37,9 @@ class Snapshot:
     positions, velocities, angular_velocities : (P, 3) float64
     orientations : (P, 4) float64, xyzw
     pressures : (P,) float64
-        Each group's volumetric stress, Pa (the Poisson term's multiplier; warm start).
+        Each group's Poisson multiplier π_i, J (its volumetric stress times its volume).
+    strains : (P,) float64
+        Each group's volumetric strain at the last iteration (the multiplier's damping).
     touches : tuple of TouchState
         Touches and pins, in the solver's link order (copies).
     probes : tuple of ProbeState
@@ -52,6 +54,7 @@ class Snapshot:
     velocities: np.ndarray
     angular_velocities: np.ndarray
     pressures: np.ndarray
+    strains: np.ndarray
     touches: tuple[TouchState, ...]
     probes: tuple[ProbeState, ...]
     params: SolverParams
@@ -64,7 +67,7 @@ class Snapshot:
         return int(self.positions.shape[0])
 
 
-_STATE = ("positions", "orientations", "velocities", "angular_velocities", "pressures")
+_STATE = ("positions", "orientations", "velocities", "angular_velocities", "pressures", "strains")
 
 
 def _params_json(params: SolverParams) -> str:
@@ -155,7 +158,8 @@ def snapshot_from_arrays(arrays: Mapping[str, np.ndarray]) -> Snapshot:
              "orientations": _get(arrays, "orientations", np.float64, (n, 4)),
              "velocities": _get(arrays, "velocities", np.float64, (n, 3)),
              "angular_velocities": _get(arrays, "angular_velocities", np.float64, (n, 3)),
-             "pressures": _get(arrays, "pressures", np.float64, (n,))}
+             "pressures": _get(arrays, "pressures", np.float64, (n,)),
+             "strains": _get(arrays, "strains", np.float64, (n,))}
     steps, diverged = (int(c) for c in _get(arrays, "counters", np.int64, (2,)))
     time_s = float(_get(arrays, "time_s", np.float64, (1,))[0])
     try:

@@ -47,6 +47,7 @@ import numpy as np
 from msgs_py.model_file import DualModel
 
 from . import kernels, materials, threads as _threads
+from .contact import ProbeSet
 from .snapshot import Snapshot
 from .virtual import ProbeState, TouchState
 from .params import MIN_COMPLIANCE, SolverParams, validate
@@ -67,6 +68,11 @@ SHAPE_CALIBRATION = 1.23
 #: 10 000 give beam stiffnesses within 1 %; at 10 000 a pin holds its point to < 0.1 µm),
 #: and the force k δ stays well conditioned (δ is ~1e-8 of the coordinates, not round-off).
 TOUCH_STIFFNESS_RATIO = 1e4
+
+#: ω of the Poisson multipliers' relaxation (:meth:`Simulation._update_volume_gain`).
+VOLUME_RELAXATION = 1.0
+#: Weight of the volumetric strain's change per iteration in the multiplier's target.
+VOLUME_DAMPING = 4.0
 
 
 @dataclass(frozen=True)
@@ -183,15 +189,17 @@ class Simulation:
             x_start=np.empty((n, 3)), x_pred=np.empty((n, 3)), x_next=np.empty((n, 3)),
             touch_target=np.zeros((n, 3)), centroid=np.empty((n, 3)),
             goal_sum=np.empty((n + self._splits[most].blocks.shape[0] - 1, 3)),
-            frame=np.empty((n if most > 1 else 0, 12)),
+            frame=np.empty((n if most > 1 else 0, 21)),
             q_start=np.empty((n, 4)), q_iter=np.empty((n, 4)), q_next=np.empty((n, 4)),
             # per particle: m Q C (9) | m (x - centre) (3)
             terms_a=np.empty((n, 12)), terms_b=np.empty((n, 12)), rot=np.empty((n, 3, 3)),
             touch_weight=np.zeros(n), speed=np.zeros(n), angular_speed=np.zeros(n))
         self._touches: dict[str, TouchState] = {}
-        self._probes: dict[str, ProbeState] = {}
+        self._probe_set = ProbeSet(model, self._rank, self._rest_model)
         #: (P,) each group's volumetric stress, Pa (internal order; the Poisson term's multiplier)
         self._pressure = np.zeros(n)
+        self._strain = np.zeros(n)  # e_i at the last iteration (the Poisson term's damping)
+        self._volume_shape: tuple[np.ndarray, np.ndarray] | None = None  # (u, base): volume_offsets
         self._apply_material(params)
         self.time_s = 0.0
         self.steps = 0
@@ -284,6 +292,8 @@ class Simulation:
              else _finite_array(angular_velocities, (n, 3), "angular_velocities"))
         self._x[:] = x[self._order]
         self._q[:] = (q / norm[:, None])[self._order]
+        self._pressure[:] = 0.0
+        self._strain[:] = 0.0
         self._v[:] = v[self._order]
         self._w[:] = w[self._order]
 
@@ -292,8 +302,9 @@ class Simulation:
         return Snapshot(positions=self.positions, orientations=self.orientations,
                         velocities=self.velocities, angular_velocities=self.angular_velocities,
                         pressures=np.take(self._pressure, self._rank),
+                        strains=np.take(self._strain, self._rank),
                         touches=tuple(_copy_touch(t) for t in self._touches.values()),
-                        probes=tuple(p.copy() for p in self._probes.values()),
+                        probes=tuple(p.copy() for p in self._probe_set.probes.values()),
                         params=self._params, steps=self.steps, time_s=self.time_s,
                         diverged_steps=self.diverged_steps)
 
@@ -310,6 +321,7 @@ class Simulation:
             if t.particles.size and (t.particles.min() < 0 or t.particles.max() >= n):
                 raise ValueError(f"snapshot touch {t.touch_id!r} names particles outside 0..{n - 1}")
         pressure = _finite_array(snapshot.pressures, (n,), "pressures")
+        strain = _finite_array(snapshot.strains, (n,), "strains")
         _check_params(snapshot.params)
         previous = self.snapshot()
         try:
@@ -325,8 +337,12 @@ class Simulation:
         # differ from 1 in the last bit, and the next step must read the very same bits)
         self._q[:] = np.asarray(snapshot.orientations, dtype=np.float64)[self._order]
         self._pressure[:] = pressure[self._order]
+        self._strain[:] = strain[self._order]
         self._touches = {t.touch_id: _copy_touch(t) for t in snapshot.touches}
-        self._probes = {p.probe_id: p.copy() for p in snapshot.probes}
+        if snapshot.probes:
+            self._probe_set.restore(snapshot.probes)
+        else:
+            self._probe_set.clear()
         self._links_dirty = True
         self.steps, self.time_s, self.diverged_steps = snapshot.steps, snapshot.time_s, snapshot.diverged_steps
 
@@ -337,7 +353,10 @@ class Simulation:
         self._q[:] = 0.0
         self._q[:, 3] = 1.0
         self._w[:] = 0.0
+        self._pressure[:] = 0.0
+        self._strain[:] = 0.0
         self._touches.clear()
+        self._probe_set.clear()
         self._links_dirty = True
 
     def set_params(self, params: SolverParams) -> None:
@@ -367,10 +386,12 @@ class Simulation:
         moduli = materials.particle_moduli(self.model, prm)[self._order]
         if np.ptp(moduli) > 0.0:
             moduli = group_moduli(self._volume, moduli, self._group_ptr, self._group_idx)
+        nu = 0.0 if prm.use_compliances else float(prm.poisson_ratio)
         if prm.use_compliances:
             weight = np.full(n, 1.0 / max(prm.shape_compliance, MIN_COMPLIANCE))
         else:
-            weight = shape_stiffness(self._volume, self._extent, moduli)
+            # the shape term is the shear (2 mu = E / (1 + nu)); the Poisson term the rest
+            weight = shape_stiffness(self._volume, self._extent, moduli) / (1.0 + nu)
         # groups are symmetric: particle j belongs to the groups of the members of its own
         weight_sum = np.add.reduceat(weight[self._group_idx], self._group_ptr[:-1])
         if prm.use_compliances:
@@ -385,7 +406,47 @@ class Simulation:
             weight=weight, weight_sum=weight_sum)
         self._groups_by_threads = {t: self._groups._replace(split=split)
                                    for t, split in self._splits.items()}
+        self._volume_term = None
+        if nu > 0.0:
+            if self._volume_shape is None:
+                self._volume_shape = volume_offsets(self._mass, self._moments, self._offsets,
+                                                    self._group_ptr, self._group_idx)
+            u, base = self._volume_shape
+            modulus = np.broadcast_to(moduli, (n,))
+            lame = SHAPE_CALIBRATION * modulus * nu / ((1.0 + nu) * (1.0 - 2.0 * nu))
+            stiffness = lame * self._volume * 9.0 / np.maximum(base, 1e-3) ** 2
+            self._volume_term = kernels.Volume(u=u, base=base, stiffness=stiffness,
+                                               gain=np.zeros(n), pressure=self._pressure,
+                                               strain=self._strain, damping=VOLUME_DAMPING)
+            self._volume_gain_key = None
         self._links_dirty = True
+
+    def _update_volume_gain(self, settings: kernels.Settings) -> None:
+        """The Poisson multipliers' relaxation for this sub-step length (cached on it).
+
+        Moving every member of group i by its particle update's response to a change Δπ_i
+        changes e_i by −S_i Δπ_i, S_i = Σ_j m_j |u_ij|² / W_j (W_j the particle update's
+        weight per unit mass: inertia, shapes, tether); the gain ω / (1 + K_i S_i) is
+        XPBD's step for the compliance 1/K_i, under-relaxed by ω = :data:`VOLUME_RELAXATION`
+        because the groups around a particle all push it at once (Jacobi).
+        """
+        key = (settings.h, settings.tether_weight)
+        if key == self._volume_gain_key:
+            return
+        from scipy import sparse
+
+        groups, volume = self._groups, self._volume_term
+        n = self.n_particles
+        w = settings.inertia_weight + groups.weight_sum + settings.tether_weight
+        members = self._group_idx.astype(np.int64)
+        owner = np.repeat(np.arange(n), np.diff(self._group_ptr))
+        scale = np.sqrt(self._mass[members] / w[members])
+        cols = (3 * members[:, None] + np.arange(3)).ravel()
+        u = sparse.csr_matrix(((volume.u * scale[:, None]).ravel(), (np.repeat(owner, 3), cols)),
+                              shape=(n, 3 * n))
+        coupling = abs(u @ u.T).sum(axis=1).A1
+        volume.gain[:] = VOLUME_RELAXATION / (1.0 + (1.0 + VOLUME_DAMPING) * volume.stiffness * coupling)
+        self._volume_gain_key = key
 
     # ------------------------------------------------------------------ measures
 
@@ -523,6 +584,59 @@ class Simulation:
         self._links_dirty = True
         return count
 
+    # ------------------------------------------------------------------ probes
+
+    def probe_begin(self, probe_id: str, centre: np.ndarray, radius: float, *, axis: np.ndarray | None = None,
+                    length: float = 0.0, friction: float = 0.0) -> ProbeState:
+        """Start probe ``probe_id``: a rigid sphere (``length`` 0) or capsule that presses the surface.
+
+        Parameters
+        ----------
+        probe_id : str
+        centre : (3,) float
+            The tip's centre, metres, model frame.
+        radius : float
+            m, > 0.  Meant to be at least the mesh's edge length (a smaller sphere can slip
+            between vertices) and to be pressed where the particles are no farther apart
+            than it (docs/simulation.md, "Probes").
+        axis : (3,) float, optional
+            The shaft's direction from the tip (default +z); any non-zero length.
+        length : float
+            The shaft's length, m, >= 0 (0: a sphere).
+        friction : float
+            Coulomb coefficient μ >= 0 (0: frictionless, the default).
+
+        It presses the deformed surface from the next step, without adhesion: see
+        :mod:`dual_model_sim.contact`.  ``ValueError`` for bad values, a duplicate id or
+        more than ``contact.MAX_PROBES`` probes; nothing changes then.
+        """
+        return self._probe_set.begin(probe_id, centre, radius, axis=axis, length=length, friction=friction,
+                                     positions=self.positions, rotations=_matrices(self.orientations))
+
+    def probe_move(self, probe_id: str, centre: np.ndarray, axis: np.ndarray | None = None) -> None:
+        """Command probe ``probe_id`` to ``centre`` (and ``axis``); its contact follows at a bounded speed.
+        ``KeyError`` for an unknown id, ``ValueError`` for a bad pose (nothing changes)."""
+        self._probe_set.move(probe_id, centre, axis)
+
+    def probe_end(self, probe_id: str) -> None:
+        """Remove probe ``probe_id`` (``KeyError`` if unknown)."""
+        self._probe_set.end(probe_id)
+
+    def probe_force(self, probe_id: str) -> np.ndarray:
+        """(3,) float64 N, model frame: the force probe ``probe_id`` applied to the model in the
+        last step (zero before its first step and while it touches nothing); ``KeyError`` if unknown."""
+        self._probe_set.lag(probe_id)  # KeyError for an unknown id
+        return self._probe_set.forces[probe_id].copy()
+
+    @property
+    def probes(self) -> dict[str, ProbeState]:
+        """Probes, id -> state (copies)."""
+        return {key: p.copy() for key, p in self._probe_set.probes.items()}
+
+    def probe_lag(self, probe_id: str) -> float:
+        """How far (m) probe ``probe_id``'s contact trails its commanded pose (a fast move)."""
+        return self._probe_set.lag(probe_id)
+
     def _rebuild_links(self) -> None:
         states = list(self._touches.values())
         if states:
@@ -590,6 +704,7 @@ class Simulation:
         work = self._work
         # one sub-step: the kernel's own x_start/q_start hold the state before the step
         saved = (work.x_start, work.q_start) if prm.substeps == 1 else (self._x.copy(), self._q.copy())
+        saved_pressure = (self._pressure.copy(), self._strain.copy()) if self._volume_term is not None else None
         h = prm.time_step / prm.substeps
         settings = kernels.Settings(
             gravity=np.asarray(prm.gravity, dtype=np.float64), h=h, substeps=prm.substeps,
@@ -598,8 +713,19 @@ class Simulation:
             tether_weight=1.0 / max(prm.tether_compliance, MIN_COMPLIANCE) if prm.tether else 0.0,
             decay=math.exp(-prm.damping * h), max_speed=float(prm.max_speed),
             max_angular_speed=float(prm.max_angular_speed))
+        volume = self._volume_term
+        if volume is not None:
+            self._update_volume_gain(settings)
+        contact = None
+        if self._probe_set.probes:
+            x = self.positions
+            contact = self._probe_set.prepare(x, _matrices(self.orientations), time_step=prm.time_step,
+                                              substeps=prm.substeps, max_speed=prm.max_speed)
         with self.kernel_threads.call() as (threads, run):
-            run._integrate(self._state, self._groups_by_threads[threads], self._links, settings, work)
+            run._integrate(self._state, self._groups_by_threads[threads], self._links, settings, work,
+                           volume, *(contact or (None, None)))
+        if contact is not None:
+            self._probe_set.finish(*contact)
         limit = self._params.divergence_factor * self._radius
         code, energy, max_speed, max_angular_speed = kernels._health(
             self._x, self._q, self._v, self._w, self._mass, self._centre, limit, work.speed,
@@ -611,6 +737,8 @@ class Simulation:
                        f"a particle left the sphere of {limit:.3g} m around the rest centroid")
             message += "; the last good state was restored"
             self._x[:], self._q[:] = saved[0], saved[1]
+            if saved_pressure is not None:
+                self._pressure[:], self._strain[:] = saved_pressure
             self._v[:] = 0.0
             self._w[:] = 0.0
             work.speed[:] = 0.0
@@ -715,6 +843,29 @@ def group_extents(mass: np.ndarray, offsets: np.ndarray, group_ptr: np.ndarray,
     outer = mass[group_idx][:, None, None] * offsets[:, :, None] * offsets[:, None, :]
     moment = np.add.reduceat(outer, np.asarray(group_ptr[:-1], dtype=np.int64), axis=0)
     return np.linalg.eigvalsh(moment)[:, -1]
+
+
+def volume_offsets(mass: np.ndarray, moments: np.ndarray, offsets: np.ndarray, group_ptr: np.ndarray,
+                   group_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What the Poisson term needs of the rest groups: ``(u (E, 3), base (P,))``.
+
+    ``u`` of entry (i, j) is M_i⁻¹ r_j with r_j = x̄_j − c̄_i and the regularised rest
+    moment M_i = Σ_j m_j (r_j r_jᵀ + C_j) (the members' own ellipsoids keep a flat group's
+    M_i invertible); ``base_i`` = tr(Σ_j m_j r_j r_jᵀ M_i⁻¹), the value of tr(R_iᵀ B_i) at
+    rest, so e_i = tr(R_iᵀ B_i) − base_i is 0 at rest and base_i / 3 · tr ε under a small
+    strain ε (3 for a round group of many members, 2 along a flat one's plane).
+    """
+    start = np.asarray(group_ptr[:-1], dtype=np.int64)
+    m = mass[group_idx]
+    outer = m[:, None, None] * offsets[:, :, None] * offsets[:, None, :]
+    spread = np.add.reduceat(outer, start, axis=0)
+    regular = spread + np.add.reduceat(m[:, None, None] * moments[group_idx], start, axis=0)
+    inverse = np.linalg.inv(regular)
+    inverse = 0.5 * (inverse + np.swapaxes(inverse, 1, 2))
+    owner = np.repeat(np.arange(len(start)), np.diff(np.asarray(group_ptr, dtype=np.int64)))
+    u = np.ascontiguousarray(np.einsum("eij,ej->ei", inverse[owner], offsets))
+    base = np.einsum("pij,pji->p", spread, inverse)
+    return u, base
 
 
 def group_moduli(volume: np.ndarray, moduli: np.ndarray, group_ptr: np.ndarray,

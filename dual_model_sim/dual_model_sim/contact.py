@@ -1,0 +1,308 @@
+"""Probes: rigid spheres and capsules that press, slide and let go of the deformed surface.
+
+A touch *grabs* material (zero-length links, it pulls as well as pushes); a probe only
+*pushes*.  Its contact is found on the fine surface the user sees (the reduced mesh,
+skinned by the particles) and reaches the particles through the skinning weights, so the
+contact patch is the probe's, not a particle's: see :mod:`dual_model_sim.contact_kernels`
+for the projection and its force.
+
+What :class:`ProbeSet` does around each step, for every probe:
+
+- **Follows the commanded pose at a bounded speed.**  The pose the contact acts at
+  (``ProbeState.current``) moves towards the commanded one by at most
+  :data:`MAX_STEP_FRACTION` of the probe's radius per sub-step, so no surface vertex can
+  pass from outside the probe to beyond its axis in one sub-step: a probe moved faster
+  than that lags behind the command (``lag_m``) instead of jumping through a wall.
+- **Starts where it fits.**  A probe that begins overlapping the surface acts with the
+  radius that reaches the nearest surface vertex and grows to its own radius at the same
+  bounded rate, pushing the surface aside gradually: nothing is pushed by a jump.  A probe
+  whose tip is inside the tissue (the nearest vertex's outward normal faces away from it)
+  keeps the radius that fits and grows only once the tip is outside; meanwhile it touches
+  the surface around it from inside, as a probe in a cavity does.
+- **Picks candidate vertices.**  Those of the particles whose skinned vertices can reach
+  the probe during the step (their rest reach, a growth allowance, and the step's motion).
+
+Bad input raises ``ValueError`` (``KeyError`` for an unknown id) and changes nothing.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from msgs_py.model_file import DualModel
+
+from .contact_kernels import Contacts, Probes
+from .skinning import top_k_weights, vertex_normals
+from .virtual import ProbeState
+
+__all__ = ["MAX_PROBES", "MAX_STEP_FRACTION", "ProbeSet", "validate_probe"]
+
+#: Most probes at once (each costs a candidate search per step).
+MAX_PROBES = 16
+#: Most a probe's contact pose moves per sub-step, in radii (see the module docstring).
+MAX_STEP_FRACTION = 0.5
+#: Skinning influences per vertex: the Skinner's default, so the probe meets the surface shown.
+CONTACT_INFLUENCES = 8
+#: Candidate reach allowance: a vertex's skinned distance from its bone may grow this much.
+REACH_SLACK = 1.5
+
+
+def _vector(value, name: str, probe_id: str) -> np.ndarray:
+    try:
+        v = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"probe {probe_id!r}: {name} must be 3 numbers, got {value!r}") from None
+    if v.shape != (3,):
+        raise ValueError(f"probe {probe_id!r}: {name} must be 3 numbers, got shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"probe {probe_id!r}: {name} contains NaN or inf")
+    return v
+
+
+def _axis(axis, probe_id: str) -> np.ndarray:
+    a = _vector(axis, "axis", probe_id)
+    norm = float(np.linalg.norm(a))
+    if norm < 1e-12:
+        raise ValueError(f"probe {probe_id!r}: axis must not be zero")
+    return a / norm
+
+
+def validate_probe(probe_id, radius, length, friction) -> tuple[str, float, float, float]:
+    """Checked ``(id, radius, length, friction)``; ``ValueError`` naming the first problem."""
+    if not isinstance(probe_id, str) or not probe_id:
+        raise ValueError(f"probe id must be a non-empty string, got {probe_id!r}")
+    values = []
+    for name, value, low_open in (("radius", radius, True), ("length", length, False),
+                                  ("friction", friction, False)):
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+            raise ValueError(f"probe {probe_id!r}: {name} must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"probe {probe_id!r}: {name} must be finite, got {value}")
+        if value < 0.0 or (low_open and value == 0.0):
+            bound = "> 0" if low_open else ">= 0"
+            raise ValueError(f"probe {probe_id!r}: {name} must be {bound}, got {value}")
+        values.append(value)
+    return (probe_id, *values)
+
+
+class ProbeSet:
+    """The probes of one simulation and what their contact needs of the model.
+
+    Parameters
+    ----------
+    model : DualModel
+        Its reduced mesh and skinning weights are the contact surface.
+    rank : (P,) int64
+        Model particle j is the solver's internal particle ``rank[j]``.
+    rest : (P, 3) float64
+        Rest particle positions, model order.
+    """
+
+    def __init__(self, model: DualModel, rank: np.ndarray, rest: np.ndarray) -> None:
+        self.probes: dict[str, ProbeState] = {}
+        self.forces: dict[str, np.ndarray] = {}
+        self._model = model
+        self._rank = rank
+        self._rest = rest
+        self._mesh: tuple | None = None  # built on the first probe
+
+    # ------------------------------------------------------------------ the surface
+
+    def _surface(self):
+        """(bones (V, K) int64 model order, weights (V, K), offsets (V, K, 3), normals (V, 3),
+        reach (P,), vertices of each particle as CSR (ptr, idx))."""
+        if self._mesh is None:
+            m = self._model
+            vertices = np.asarray(m.vertices, dtype=np.float64)
+            if vertices.shape[0] == 0:
+                raise ValueError("the model has no surface mesh for a probe to touch")
+            bones, weights, _ = top_k_weights(m.weights_indptr, m.weights_indices, m.weights_data,
+                                              CONTACT_INFLUENCES)
+            bones = bones.astype(np.int64)
+            weights = weights.astype(np.float64)
+            offsets = vertices[:, None, :] - self._rest[bones]
+            normals = vertex_normals(vertices.astype(np.float32), np.asarray(m.faces, dtype=np.int32))
+            used = weights > 0.0
+            owner = bones[used]
+            distance = np.linalg.norm(offsets[used], axis=1)
+            n = self._rest.shape[0]
+            reach = np.zeros(n)
+            np.maximum.at(reach, owner, distance)
+            order = np.argsort(owner, kind="stable")
+            ptr = np.zeros(n + 1, dtype=np.int64)
+            np.cumsum(np.bincount(owner, minlength=n), out=ptr[1:])
+            vertex_of = np.nonzero(used)[0][order]
+            self._mesh = (bones, weights, offsets, normals.astype(np.float64), reach, ptr, vertex_of)
+        return self._mesh
+
+    def skinned(self, vertices: np.ndarray, positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+        """(n, 3) skinned positions of ``vertices`` (model order particles and their (P, 3, 3) rotations)."""
+        bones, weights, offsets = self._surface()[:3]
+        b, w, d = bones[vertices], weights[vertices], offsets[vertices]
+        return np.einsum("vk,vki->vi", w, positions[b] + np.einsum("vkij,vkj->vki", rotations[b], d))
+
+    # ------------------------------------------------------------------ begin, move, end
+
+    def begin(self, probe_id: str, centre, radius: float, *, axis=None, length: float = 0.0,
+              friction: float = 0.0, positions: np.ndarray, rotations: np.ndarray) -> ProbeState:
+        probe_id, radius, length, friction = validate_probe(probe_id, radius, length, friction)
+        centre = _vector(centre, "centre", probe_id)
+        axis = np.array([0.0, 0.0, 1.0]) if axis is None else _axis(axis, probe_id)
+        if probe_id in self.probes:
+            raise ValueError(f"probe {probe_id!r} has already begun")
+        if len(self.probes) >= MAX_PROBES:
+            raise ValueError(f"at most {MAX_PROBES} probes at once (probe {probe_id!r} refused)")
+        self._surface()
+        state = ProbeState(probe_id=probe_id, radius=radius, length=length, friction=friction,
+                           centre=centre, axis=axis, current=centre, current_axis=axis, current_radius=0.0)
+        state.current_radius = min(radius, self._clearance(state, positions, rotations, radius))
+        self.probes[probe_id] = state
+        self.forces[probe_id] = np.zeros(3)
+        return state
+
+    def move(self, probe_id: str, centre, axis=None) -> None:
+        state = self._get(probe_id)
+        centre = _vector(centre, "centre", probe_id)
+        axis = state.axis if axis is None else _axis(axis, probe_id)
+        state.centre, state.axis = centre, axis
+
+    def end(self, probe_id: str) -> None:
+        self._get(probe_id)
+        del self.probes[probe_id]
+        del self.forces[probe_id]
+
+    def _get(self, probe_id: str) -> ProbeState:
+        if probe_id not in self.probes:
+            raise KeyError(f"no probe {probe_id!r}")
+        return self.probes[probe_id]
+
+    def lag(self, probe_id: str) -> float:
+        """How far (m) the contact's pose trails the commanded one."""
+        state = self._get(probe_id)
+        return float(np.linalg.norm(state.centre - state.current))
+
+    # ------------------------------------------------------------------ the step
+
+    def _near(self, state: ProbeState, positions: np.ndarray, margin: float) -> np.ndarray:
+        """Vertices that can come within ``state.radius`` of the probe's swept pose."""
+        reach, ptr, vertex_of = self._surface()[4:]
+        ends = np.array([state.current, state.centre, state.current + state.length * state.current_axis,
+                         state.centre + state.length * state.axis])
+        a = ends.min(axis=0) - state.radius - margin
+        b = ends.max(axis=0) + state.radius + margin
+        slack = REACH_SLACK * reach
+        inside = np.all((positions >= a - slack[:, None]) & (positions <= b + slack[:, None]), axis=1)
+        particles = np.nonzero(inside)[0]
+        if particles.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        pieces = [vertex_of[ptr[j]:ptr[j + 1]] for j in particles]
+        return np.unique(np.concatenate(pieces))
+
+    def _clearance(self, state: ProbeState, positions: np.ndarray, rotations: np.ndarray, limit: float) -> float:
+        """Distance from the probe's current segment to the nearest surface vertex (at most ``limit``)."""
+        near = self._near(state, positions, limit)
+        if near.size == 0:
+            return limit
+        points = self.skinned(near, positions, rotations)
+        return min(limit, float(np.min(_segment_distance(points, state.current, state.current_axis,
+                                                         state.length))))
+
+    def prepare(self, positions: np.ndarray, rotations: np.ndarray, *, time_step: float, substeps: int,
+                max_speed: float) -> tuple[Contacts, Probes] | None:
+        """The kernel's arrays for the next step (None without probes); advances the contact poses."""
+        if not self.probes:
+            return None
+        states = list(self.probes.values())
+        tip0 = np.array([s.current for s in states])
+        axis0 = np.array([s.current_axis for s in states])
+        radius0 = np.array([s.current_radius for s in states])
+        margin = max_speed * time_step
+        rows = []
+        for p, state in enumerate(states):
+            step = MAX_STEP_FRACTION * state.radius * substeps
+            move = state.centre - state.current
+            distance = float(np.linalg.norm(move))
+            state.current = state.centre.copy() if distance <= step else state.current + move * (step / distance)
+            state.current_axis = state.axis.copy()  # a turn about the tip moves the shaft; bounded by its length
+            near = self._near(state, positions, margin + step)
+            rows.append((p, near))
+            if state.current_radius < state.radius and not self._inside(state, near, positions, rotations):
+                state.current_radius = min(state.radius, state.current_radius + step)
+        bones, weights, offsets, normals = self._surface()[:4]
+        vertices = np.concatenate([r[1] for r in rows]) if rows else np.zeros(0, dtype=np.int64)
+        owner = np.concatenate([np.full(len(r[1]), r[0], dtype=np.uint32) for r in rows])
+        stick, sticking = self._sticks(states, rows)
+        contacts = Contacts(particle=self._rank[bones[vertices]].astype(np.uint32),
+                            weight=np.ascontiguousarray(weights[vertices]),
+                            offset=np.ascontiguousarray(offsets[vertices]),
+                            normal=np.ascontiguousarray(normals[vertices]), probe=owner,
+                            stick=stick, sticking=sticking, touching=np.zeros(len(vertices), dtype=np.uint8))
+        q = len(states)
+        probes = Probes(tip0=tip0, tip1=np.array([s.current for s in states]), axis0=axis0,
+                        axis1=np.array([s.current_axis for s in states]),
+                        length=np.array([s.length for s in states]), radius0=radius0,
+                        radius1=np.array([s.current_radius for s in states]),
+                        friction=np.array([s.friction for s in states]), tip=np.zeros((q, 3)),
+                        end=np.zeros((q, 3)), radius=np.zeros(q), force=np.zeros((q, 3)))
+        self._last = (states, rows, vertices)
+        return contacts, probes
+
+    def _inside(self, state: ProbeState, near: np.ndarray, positions: np.ndarray,
+                rotations: np.ndarray) -> bool:
+        """The tip is inside the tissue: the nearest surface vertex's outward normal faces away from it."""
+        if near.size == 0:
+            return False
+        points = self.skinned(near, positions, rotations)
+        nearest = int(np.argmin(np.linalg.norm(points - state.current, axis=1)))
+        bones, normals = self._surface()[0], self._surface()[3]
+        normal = rotations[bones[near[nearest], 0]] @ normals[near[nearest]]
+        return float(normal @ (state.current - points[nearest])) < 0.0
+
+    def _sticks(self, states, rows) -> tuple[np.ndarray, np.ndarray]:
+        parts, flags = [], []
+        for p, near in rows:
+            state = states[p]
+            stick = np.zeros((len(near), 3))
+            flag = np.zeros(len(near), dtype=np.uint8)
+            if state.friction > 0.0 and state.stick_vertex.size:
+                where = np.searchsorted(near, state.stick_vertex)
+                found = (where < len(near)) & (near[np.minimum(where, len(near) - 1)] == state.stick_vertex)
+                stick[where[found]] = state.stick_point[found]
+                flag[where[found]] = 1
+            parts.append(stick)
+            flags.append(flag)
+        return (np.concatenate(parts) if parts else np.zeros((0, 3)),
+                np.concatenate(flags) if flags else np.zeros(0, dtype=np.uint8))
+
+    def finish(self, contacts: Contacts, probes: Probes) -> None:
+        """Read the step's forces and the vertices that stick back into the probes."""
+        states, rows, vertices = self._last
+        start = 0
+        for p, near in rows:
+            state = states[p]
+            self.forces[state.probe_id] = probes.force[p].copy()
+            stop = start + len(near)
+            if state.friction > 0.0:
+                held = np.nonzero(contacts.sticking[start:stop])[0]
+                state.stick_vertex = near[held].astype(np.int64)
+                state.stick_point = contacts.stick[start:stop][held].copy()
+            start = stop
+
+    def restore(self, probes) -> None:
+        self._surface()
+        self.probes = {p.probe_id: p.copy() for p in probes}
+        self.forces = {p.probe_id: np.zeros(3) for p in probes}
+
+    def clear(self) -> None:
+        self.probes.clear()
+        self.forces.clear()
+
+
+def _segment_distance(points: np.ndarray, tip: np.ndarray, axis: np.ndarray, length: float) -> np.ndarray:
+    """(n,) distance of each point from the segment tip .. tip + length * axis."""
+    rel = points - tip
+    t = np.clip(rel @ axis, 0.0, length) if length > 0.0 else np.zeros(len(points))
+    return np.linalg.norm(rel - t[:, None] * axis, axis=1)
