@@ -26,6 +26,9 @@ palpate_bridge:
     raycast_backend: auto        # auto | embree | numba: ray casting on the deformed surface
     frame_id: palpate_model      # frame stamped on /touch and /cut
     diagnostics_period_s: 1.0    # /diagnostics period [s]
+    image_path: ""               # CT/MR on the labels' grid, shown as slices on the page (palpate up --image);
+                                 # refused with the reason when its grid differs from the model's; "" = none
+    image_max_side: 256          # the page's copy of the image: at most this many voxels a side (uint8)
     keep_alive_s: 0.5            # KEEP_ALIVE on /touch for each held touch every this many s; the sim ends
                                  # touches not heard of for its touch_timeout_s (0 = send none)
     # A haptic arm or 6-DoF mouse (docs/bridge.md, "Devices"): with device.pose_topic or

@@ -16,3 +16,5 @@ palpate_builder:
     #   base model), default $XDG_STATE_HOME/palpate or ~/.local/state/palpate; "" = beside output_path, or none
     cut_radius_mm: 2.0      # brush radius of a cut [mm]
     diagnostics_period_s: 0.5
+    image_path: ""          # the CT/MR the labels were drawn on (palpate up --image); checked against the labels'
+                            # grid after each build, refused with the reason otherwise; "" = none

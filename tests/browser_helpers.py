@@ -113,7 +113,7 @@ class PageBridge:
     times and sends each pose frame through the core to the page, as the node set does at 60 Hz.
     """
 
-    def __init__(self, model, *, sim: bool = False, **server_options) -> None:
+    def __init__(self, model, *, sim: bool = False, image: str | None = None, **server_options) -> None:
         import numpy as np
 
         from touch_bridge.bridge_core import BridgeCore
@@ -133,11 +133,21 @@ class PageBridge:
 
             self.sim = Simulation(model)
         self._identity = np.tile([0.0, 0.0, 0.0, 1.0], (model.n_particles, 1))
+        self.image = None
+        self.logged: list[str] = []
+        if image is not None:
+            from touch_bridge.image_feed import ImageFeed
+
+            self.image = ImageFeed(image, publish=self.server.set_image, log_error=self.logged.append,
+                                   log_info=lambda line: None)
 
     def __enter__(self) -> "PageBridge":
         self.server.start()
         self.core.set_model(self.model)
         self.core.on_poses(self.model.version, self.model.particles, self._identity)
+        if self.image is not None:
+            self.image.start()
+            self.image.set_model(self.model)
         return self
 
     def __exit__(self, *exc) -> None:

@@ -15,6 +15,7 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>msgs_py</exec_depend>
   <exec_depend>dual_model_sim</exec_depend>
+  <exec_depend>dual_model_builder</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-websockets</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>

@@ -137,6 +137,12 @@ class BuilderNode(Node):
             low=1, high=1000))
         self.declare_parameter("diagnostics_period_s", 0.5, _descriptor(
             "Period of /diagnostics [s]", double, low=0.05, high=60.0))
+        self.declare_parameter("image_path", "", _descriptor(
+            "Intensity image (CT/MR) the labels were drawn on, checked against their grid after each build "
+            "(the bridge shows it; empty: none); a different grid, a 4-D or non-scalar image is refused with "
+            "the reason", string))
+        self._image_path: str = self.get_parameter("image_path").value
+        self.image_state = "none"
         self.params = self._read_params()
         self._cut_queue_size: int = self.get_parameter("cut_queue_size").value
 
@@ -225,11 +231,29 @@ class BuilderNode(Node):
             if model is None:
                 model = self._build_new(params)
             self._hand_over(self._open_session(model))
+            self._check_image(model)
         except Exception as error:  # noqa: BLE001 - any failure is reported, the node stays up
             detail = f"{type(error).__name__}: {error}"
             self.get_logger().error(f"dual model build failed: {detail}")
             self.get_logger().debug(traceback.format_exc())
             self._set_state(level=Level.ERROR, message=f"build failed: {detail}")
+
+    def _check_image(self, model: DualModel) -> None:
+        """Whether ``image_path`` lies on the grid of the labels ``model`` was built from (after the
+        model is handed over: the check reads the whole image and must not delay it)."""
+        if not self._image_path:
+            return
+        from dual_model_builder.image import Grid, check_same_grid, load_image  # readers: as in _build_new
+
+        name = Path(self._image_path).name
+        try:
+            check_same_grid(Grid.of(load_image(self._image_path)), Grid.of(model), name=name)
+        except ValueError as error:
+            self.image_state = f"refused: {error}"
+            self.get_logger().error(f"image_path refused: {error}")
+            return
+        self.image_state = "ok"
+        self.get_logger().info(f"image {name} lies on the labels' grid")
 
     def _hand_over(self, model: DualModel) -> None:
         """Give ``model`` to the executor to publish (``_on_build_done``)."""
@@ -449,7 +473,7 @@ class BuilderNode(Node):
         values.update({f"stage_s.{name}": seconds for name, seconds in stages.items()})
         values.update({f"cuts.{name}": count for name, count in self._cut_counts.items()})
         values.update(jobs_pending=self._pending_jobs, last_cut=self._last_cut or "none",
-                      bad_input_total=self._bad.total)
+                      bad_input_total=self._bad.total, image=self.image_state)
         if self.model is not None:
             values.update(model_version=self.model.version, particles=self.model.n_particles,
                           vertices=self.model.n_vertices, faces=int(self.model.faces.shape[0]))

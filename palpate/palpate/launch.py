@@ -365,6 +365,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--input", metavar="FILE", default=None,
                         help="segmented volume for the builder (default: the embedded phantom)")
     add_labels_option(parser, help="label values that form the foreground (default: every non-zero voxel)")
+    parser.add_argument("--image", metavar="FILE", default=None,
+                        help="the CT/MR the labels were drawn on (same grid): the touch page shows its slices")
     parser.add_argument("--particles", type=int, default=None, help="target number of graph particles")
     parser.add_argument("--output", metavar="FILE", default=None,
                         help="builder saves the model here (and republishes it on restart); default: "
@@ -389,6 +391,13 @@ def _overrides(args: argparse.Namespace, started: list[str]) -> dict[str, dict[s
         out["builder"]["input_path"] = str(Path(args.input).expanduser().resolve())
     if args.labels is not None:
         out["builder"]["labels"] = list(args.labels)
+    if args.image is not None:
+        image = str(Path(args.image).expanduser().resolve())
+        if not Path(image).exists():
+            raise ValueError(f"--image {args.image}: file not found")
+        for node in ("builder", "bridge"):
+            if node in out:
+                out[node]["image_path"] = image
     if args.particles is not None:
         out["builder"]["particles"] = int(args.particles)
     if args.output is not None:
@@ -418,7 +427,9 @@ def up(argv: Sequence[str] | None = None) -> int:
         builder = overrides.setdefault("builder", {})
         if not args.no_model_cache and "output_path" not in builder:
             try:
-                key = {**builder, "config": str(Path(args.config or config_dir()).resolve())}
+                # the image is only checked and shown: the same labels make the same model
+                key = {**{k: v for k, v in builder.items() if k != "image_path"},
+                       "config": str(Path(args.config or config_dir()).resolve())}
                 builder["output_path"] = str(cached_model_path(key))
             except OSError as error:  # a cache only saves time: build without it
                 print(f"palpate up: no model cache ({error.strerror or error}: {error.filename})",

@@ -52,6 +52,7 @@ from .rerun_view import RerunView
 from .script import load_script
 from .server import TouchServer
 from .haptic_node import PARAMETERS as DEVICE_PARAMETERS
+from .image_feed import ImageFeed
 from .rerun_view import death_signal_preexec
 from .viewer_input import ViewerClickInput, ViewerInputServer
 
@@ -132,6 +133,11 @@ PARAMETERS: list[tuple[str, Any, ParameterDescriptor]] = [
                                             _STRING, constraints="one of auto, embree, numba")),
     ("frame_id", names.DEFAULT_FRAME_ID, _descriptor("Frame stamped on /touch and /cut", _STRING)),
     ("diagnostics_period_s", 1.0, _descriptor("Period of the bridge's /diagnostics status [s]", _DOUBLE)),
+    ("image_path", "", _descriptor("Intensity image (CT/MR) on the labels' grid, shown as slices on the page "
+                                   "(empty: none; palpate up --image sets it); refused with the reason when "
+                                   "its grid differs from the model's", _STRING)),
+    ("image_max_side", 256, _descriptor("Largest side of the image copy the page gets [voxels]", _INT,
+                                        low=16, high=512)),
     ("keep_alive_s", 0.5, _descriptor("Period of the KEEP_ALIVE feedback sent for every held touch, so that "
                                       "the sim can end the touches of a bridge that died (0: never) [s]",
                                       _DOUBLE)),
@@ -153,6 +159,10 @@ def validate(values: dict[str, Any]) -> list[str]:
         problems.append("diagnostics_period_s must be > 0")
     if not values["keep_alive_s"] >= 0:
         problems.append("keep_alive_s must be >= 0")
+    if values["image_path"]:
+        problem = check_input_file(values["image_path"], "image_path", max_bytes=2**34)
+        if problem is not None and not Path(values["image_path"]).is_dir():  # a DICOM series is a folder
+            problems.append(problem)
     if not (isinstance(values["max_script_bytes"], int) and values["max_script_bytes"] >= 1):
         problems.append("max_script_bytes must be an integer >= 1")
     elif values["script_path"]:
@@ -236,6 +246,12 @@ class BridgeNode(Node):
                                       on_disconnect=self.core.on_page_disconnect)
             self.core.page = self.server
 
+        self.image = None
+        if values["image_path"] and self.server is not None:
+            self.image = ImageFeed(values["image_path"], publish=self.server.set_image,
+                                   log_error=self.get_logger().error, log_info=self.get_logger().info,
+                                   max_side=values["image_max_side"])
+
         if self.view is not None and values["rerun"] == "serve" and values["rerun_input"]:
             clicks = ViewerClickInput()
             self.viewer_input = ViewerInputServer(
@@ -262,6 +278,8 @@ class BridgeNode(Node):
         if self.server is not None:
             self.server.start()
             self.get_logger().info(f"touch page: {self.server.url}")
+        if self.image is not None:
+            self.image.start()
         if self.view is not None and self.view.web_url:
             self.get_logger().info(f"Rerun web viewer: {self.view.web_url}")
         if self.viewer_input is not None:
@@ -282,6 +300,8 @@ class BridgeNode(Node):
         if current is None:  # out of the start's way, before the first cut needs it
             threading.Thread(target=raycast.preload, name="bridge-preload", daemon=True).start()
         self.core.set_model(model)
+        if self.image is not None:
+            self.image.set_model(model)
         self.get_logger().info(f"model version {model.version}: {model.n_particles} particles, "
                                f"{model.n_vertices} vertices")
         if self.view is not None and not self.core.mapper.has_poses:
@@ -406,6 +426,7 @@ class BridgeNode(Node):
             **({f"server_{key}": value for key, value in dict(self.server.stats).items()}
                if self.server is not None else {}),
             "script": self.script_state,
+            "image": self.image.state if self.image is not None else "none",
             # without the token: /diagnostics is readable by every DDS participant on the machine
             "page_url": self.server.url.split("?", 1)[0] if self.server is not None else "",
             "rerun_url": (self.view.web_url or "") if self.view is not None else "",

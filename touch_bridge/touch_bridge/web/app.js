@@ -7,6 +7,7 @@
 import * as THREE from 'three';
 import { Clipping, parseCaps } from './clip.js';
 import { Measurements } from './measure.js';
+import { Slices } from './slices.js';
 import { Structures, parseStructures } from './structures.js';
 import { Surface } from './surface.js';
 
@@ -87,6 +88,12 @@ const structures = new Structures(panel.structures, () => { applyLook(); clip.re
 const clip = new Clipping({ scene, list: panel.planes, structures, sendView: () => sendView(), model: () => model });
 const measure = new Measurements({ scene, list: panel.measurements, labels: document.getElementById('labels'),
                                    project: (p) => project(p), storage: storageOrNull() });
+
+const slices = new Slices({
+  scene, controls: document.getElementById('image-controls'), section: document.getElementById('image-section'),
+  surface: () => (model ? model.surface : null), faceShown: (f) => structures.faceShown(f),
+  colourOfFace: (f) => (structures.table[structures.faces[f]] || structures.table[0]).color,
+});
 
 function storageOrNull() {
   try { return window.localStorage; } catch { return null; } // a sandboxed page has none
@@ -383,6 +390,8 @@ function onText(text) {
   else if (message.type === 'status') {
     if (typeof message.text === 'string') statusText = message.text;
     if (Array.isArray(message.touches)) showServerTouches(message.touches);
+  } else if (message.type === 'image') {
+    slices.onMessage(message);
   } else if (message.type === 'error') {
     counters.errors++;
     lastError = String(message.reason);
@@ -507,6 +516,11 @@ canvas.addEventListener('pointerdown', (event) => {
     pointers.set(event.pointerId, { ...base, role: 'orbit' });
     return;
   }
+  const inset = slices.insetRect(canvas.clientWidth, canvas.clientHeight);
+  if (inset && x >= inset.x && x < inset.x + inset.w && y >= inset.y && y < inset.y + inset.h) {
+    pointers.set(event.pointerId, { ...base, role: 'slice', height: inset.h }); // drag: through the slices
+    return;
+  }
   if (ui.mode === 'cut') {
     if (!stroke) {
       stroke = { pointerId: event.pointerId, points: [[x, y]], camera: cameraDict() };
@@ -552,6 +566,8 @@ canvas.addEventListener('pointermove', (event) => {
   if (pointer.role === 'pull') {
     send({ type: 'touch', phase: 'move', id: pointer.id, x, y, camera: cameraDict() });
     if (!serverTouches) setMarker(pointer.id, atDepth(x, y, pointer.depth), false);
+  } else if (pointer.role === 'slice') {
+    slices.dragInset(dy, pointer.height);
   } else if (pointer.role === 'clip') {
     clip.move(pointer.plane, -dy * metresPerPixel(clip.planes[pointer.plane]?.handle.position ?? view.target));
   } else if (pointer.role === 'measure') {
@@ -693,6 +709,8 @@ function resize() {
     camera.aspect = w / Math.max(h, 1);
     placeCamera();
     drawInk();
+    // the panel opens below the toolbar, however many rows it wraps into
+    document.getElementById('panel').style.top = `${document.getElementById('toolbar').getBoundingClientRect().bottom + 8}px`;
   }
 }
 
@@ -703,8 +721,10 @@ function frame(now) {
     clip.update(model.surface);
     measure.update(model.surface, !renderer.xr.isPresenting);
   }
+  slices.update(now);
   for (const listener of frameListeners) listener(now);
   renderer.render(scene, camera);
+  if (!renderer.xr.isPresenting) slices.renderInset(renderer, canvas.clientWidth, canvas.clientHeight);
   counters.frames++;
   if (frameTimes.length) frameIntervals.push(now - frameTimes[frameTimes.length - 1]);
   if (frameIntervals.length > 600) frameIntervals.shift();
@@ -748,6 +768,14 @@ window.__palpate = {
     showAll: () => structures.showAll(),
     meshes: () => (model ? model.meshes.map((m) => ({ row: m.userData.row, visible: m.visible,
                                                       faces: m.geometry.index.count / 3 })) : []),
+  },
+  slices: {
+    state: () => slices.state(),
+    set: (axis, position) => slices.set(axis, position),
+    show: (axis, shown) => slices.show(axis, shown),
+    setWindow: (level, width) => slices.setWindow(level, width),
+    valueAt: (x, y, z) => slices.valueAt([x, y, z]),
+    insetRect: () => slices.insetRect(canvas.clientWidth, canvas.clientHeight),
   },
   clip: {
     add: (point, normal) => clip.add(new THREE.Vector3(...point), new THREE.Vector3(...normal), null, view.size * 0.04),
