@@ -14,6 +14,9 @@ CUT = "/cut"
 RVIZ_FEEDBACK = "/palpate_rviz/feedback"
 #: Status of every node: ``diagnostic_msgs/DiagnosticArray``.
 DIAGNOSTICS = "/diagnostics"
+#: Probes (rigid spheres and capsules that press the deformed surface): ``visualization_msgs/MarkerArray``
+#: of SPHERE / CYLINDER markers, what RViz draws (conventions: ``msgs_py.probes``).
+PROBES = "/probes"
 
 #: Sim node services (``std_srvs/Trigger``), private to the node.
 CLEAR_PINS = "~/clear_pins"
@@ -38,6 +41,9 @@ TOUCH_FORCE = "~/touch_force"
 #: The sim's complete state at one step (``std_msgs/UInt8MultiArray``, an ``.npz`` payload; see
 #: docs/ros.md and ``dual_model_sim.keyframes``): what a replay starts from mid-recording.
 KEYFRAME = "~/keyframe"
+#: The force every probe applies to the heart, ``geometry_msgs/WrenchStamped`` at the pose rate, one
+#: topic for all probes (``header.frame_id`` names the probe: ``msgs_py.probes.probe_force_frame``).
+PROBE_FORCE = "~/probe_force"
 
 
 def private_service(node_name: str, service: str, namespace: str = "/") -> str:
@@ -62,6 +68,11 @@ def touch_id_token(touch_id: str) -> str:
 def touch_force_topic(touch_id: str, node_name: str = SIM_NODE, namespace: str = "/") -> str:
     """Fully qualified force topic of one touch: ``/palpate_sim/touch_force/<token>``."""
     return f"{namespace.rstrip('/')}/{node_name}/{TOUCH_FORCE[2:]}/{touch_id_token(touch_id)}"
+
+
+def probe_force_topic(node_name: str = SIM_NODE, namespace: str = "/") -> str:
+    """Fully qualified topic of the probes' forces: ``/palpate_sim/probe_force``."""
+    return f"{namespace.rstrip('/')}/{node_name}/{PROBE_FORCE[2:]}"
 
 
 def touch_id_from_token(token: str) -> str:

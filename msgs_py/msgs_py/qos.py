@@ -51,3 +51,15 @@ FORCE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
 KEYFRAME = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=4,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.VOLATILE)
+
+#: ``/probes``: an ADD that begins a probe and every DELETE matter (reliable); room for a burst of
+#: moves from several devices (consecutive moves of one probe coalesce in the sim).
+PROBES = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
+                    reliability=ReliabilityPolicy.RELIABLE,
+                    durability=DurabilityPolicy.VOLATILE)
+
+#: ``/palpate_sim/probe_force``: one topic for every probe, so up to 16 messages a frame
+#: (``dual_model_sim.contact.MAX_PROBES``): four frames of them.
+PROBE_FORCE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)

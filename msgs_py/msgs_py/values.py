@@ -1,4 +1,4 @@
-"""The values that cross the wire, each defined once: touch events and cut strokes.
+"""The values that cross the wire, each defined once: touch events, cut strokes and probe commands.
 
 Plain numpy data, no ROS: the codecs (``msgs_py.codecs``) turn them into standard
 messages and back; the builder, the sim and the bridge use them as they are.
@@ -16,8 +16,8 @@ import numpy as np
 
 from .names import DEFAULT_FRAME_ID
 
-__all__ = ["BEGIN", "CLICK", "END", "KEEP_ALIVE", "MOVE", "PIN", "TOUCH_KINDS", "UNPIN", "Stroke",
-           "TouchEvent", "load_stroke"]
+__all__ = ["BEGIN", "CLICK", "END", "KEEP_ALIVE", "MOVE", "PIN", "PROBE_ADD", "PROBE_DELETE", "PROBE_DELETE_ALL",
+           "PROBE_KINDS", "TOUCH_KINDS", "UNPIN", "ProbeCommand", "Stroke", "TouchEvent", "load_stroke", "probe_id"]
 
 BEGIN, MOVE, END, PIN, UNPIN, KEEP_ALIVE, CLICK = "begin", "move", "end", "pin", "unpin", "keep_alive", "click"
 #: Touch kinds; ``keep_alive`` and ``click`` are what RViz also sends and carry no action.
@@ -50,6 +50,68 @@ class TouchEvent:
     stamp: Any = None
     frame_id: str = DEFAULT_FRAME_ID
     client_id: str = ""
+
+
+PROBE_ADD, PROBE_DELETE, PROBE_DELETE_ALL = "add", "delete", "delete_all"
+#: Probe command kinds: a marker's ADD (begin the probe, or move it), DELETE (end it), DELETEALL.
+PROBE_KINDS = (PROBE_ADD, PROBE_DELETE, PROBE_DELETE_ALL)
+
+
+def probe_id(ns: str, marker_id: int) -> str:
+    """The id of the probe a marker names: ``"<ns>/<id>"`` (``"haptic0/0"``)."""
+    return f"{ns}/{int(marker_id)}"
+
+
+@dataclass(frozen=True, eq=False)
+class ProbeCommand:
+    """One probe marker, decoded: begin or move a probe (``add``), end it (``delete``), end many
+    (``delete_all``).  ``msgs_py.probes`` checks and converts it; a probe is a rigid sphere
+    (``length`` 0) or capsule that presses the deformed surface (``dual_model_sim.contact``).
+
+    Attributes
+    ----------
+    kind : str
+        One of ``PROBE_KINDS``.
+    ns : str
+        The marker's namespace; with ``marker_id`` it names the probe (:attr:`probe_id`).
+        ``delete_all``: the namespace whose probes end (``""``: every probe).
+    marker_id : int
+        The marker's id (int32).
+    centre : (3,) float64 or None
+        ``add``: the tip's centre (a sphere's centre), metres, model frame.
+    axis : (3,) float64 or None
+        ``add``: the unit shaft direction, from the tip up the shaft (a sphere's is unused).
+    radius : float
+        ``add``: metres, > 0.
+    length : float
+        ``add``: the shaft's length, metres, >= 0 (0: a sphere).
+    friction : float
+        ``add``: Coulomb coefficient μ >= 0 (0: frictionless).
+    stamp : builtin_interfaces/Time or None
+        The marker's stamp, as received.
+    frame_id : str
+        The frame the pose is given in.
+    """
+
+    kind: str
+    ns: str = ""
+    marker_id: int = 0
+    centre: np.ndarray | None = None
+    axis: np.ndarray | None = None
+    radius: float = 0.0
+    length: float = 0.0
+    friction: float = 0.0
+    stamp: Any = None
+    frame_id: str = DEFAULT_FRAME_ID
+
+    @property
+    def probe_id(self) -> str:
+        return probe_id(self.ns, self.marker_id)
+
+    @property
+    def shape(self) -> tuple[float, float, float]:
+        """``(radius, length, friction)``: what a probe keeps from its begin on."""
+        return (self.radius, self.length, self.friction)
 
 
 @dataclass(frozen=True, eq=False)
