@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dual_model_sim.keyframes import (Keyframe, KeyframeClock, SessionState, keyframe_from_arrays,
-                                      keyframe_to_arrays, makes_model)
+from dual_model_sim.keyframes import (Keyframe, KeyframeClock, KeyframeFormatError, SessionState,
+                                      keyframe_from_arrays, keyframe_to_arrays, makes_model)
 from dual_model_sim.params import SolverParams
 from dual_model_sim.session import SimSession
 from dual_model_sim.solver import Simulation
@@ -152,6 +152,14 @@ def _relabel(msg: UInt8MultiArray) -> UInt8MultiArray:
 def test_a_spoilt_keyframe_message_is_refused_with_the_reason(spoil, match):
     with pytest.raises(ValueError, match=match):
         codecs.keyframe_from_msg(spoil(_keyframe_msg()))
+
+
+@pytest.mark.parametrize("name", ["keyframe_format", "snapshot_format"])
+def test_a_keyframe_of_another_format_says_so(name):
+    arrays = codecs.keyframe_from_msg(_keyframe_msg()).arrays
+    arrays[name] = arrays[name] + 1
+    with pytest.raises(KeyframeFormatError, match=rf"its {name} is \d+, this palpate reads \d+"):
+        keyframe_from_arrays(arrays)
 
 
 @pytest.mark.parametrize("text, match", [
@@ -515,8 +523,16 @@ def _other_particle_count(msg: UInt8MultiArray) -> UInt8MultiArray:
                                   model_version=version, step=step)
 
 
+def _other_format(msg: UInt8MultiArray) -> UInt8MultiArray:
+    version, step = codecs.keyframe_label_from_msg(msg)
+    arrays = codecs.keyframe_from_msg(msg).arrays
+    arrays["snapshot_format"] = arrays["snapshot_format"] + 1
+    return codecs.keyframe_to_msg(arrays, model_version=version, step=step)
+
+
 @pytest.mark.parametrize("case, match", [
     ("corrupt", r"keyframe of step \d+ \(.*\) is corrupt: .*CRC"),
+    ("other format", r"keyframe of step \d+ .* was written by another palpate: its snapshot_format is \d+"),
     ("truncated payload", r"keyframe of step \d+ .* is corrupt: .*truncated"),
     ("truncated message", r"the keyframe at [\d.]+ s is corrupt: .*does not deserialize"),
     ("other particle count", r"keyframe of step \d+ .* has \d+ particles, model version \d+ 200"),
@@ -533,7 +549,8 @@ def test_a_bad_keyframe_is_refused_in_one_line_with_exit_2_and_nothing_written(l
     elif case == "truncated message":
         changed = _truncate_first_keyframe_cdr(late["path"], bad)
     else:
-        edit = {"corrupt": _corrupt, "truncated payload": _truncate, "other particle count": _other_particle_count}
+        edit = {"corrupt": _corrupt, "truncated payload": _truncate, "other particle count": _other_particle_count,
+                "other format": _other_format}
         changed = _copy(late["path"], bad, keyframe=_first_keyframe(edit[case]))
     assert changed  # a file without keyframes has nothing to spoil: this case would not be tested
     output = tmp_path / "out.rrd"

@@ -41,6 +41,8 @@ def _scripted_run(ros, path: Path) -> None:
     touch_pub = ros.node.create_publisher(InteractiveMarkerFeedback, names.TOUCH, qos.TOUCH)
     first, second = small_model(0, particles=200), small_model(1, particles=200)
     ros.spin_until(lambda: recorder.count_publishers(names.PARTICLE_POSES) > 0, what="the recorder to see the sim")
+    # the recorder takes the sim's own topics as it discovers them: wait for it, so that it holds step 0
+    ros.spin_until(lambda: sim.count_subscribers(APPLIED_TOPIC) > 0, what="the recorder to take the applied events")
     model_pub.publish(codecs.model_to_msg(first))
     ros.spin_until(lambda: recorder.writer.counts[APPLIED_TOPIC] > 5, what="recorded steps")
     point = first.particles[np.argmax(first.particles[:, 2])]

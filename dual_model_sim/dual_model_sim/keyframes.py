@@ -42,14 +42,18 @@ from typing import Any
 
 import numpy as np
 
-from .snapshot import Snapshot, snapshot_from_arrays, snapshot_to_arrays
+from .snapshot import SNAPSHOT_FORMAT, Snapshot, snapshot_from_arrays, snapshot_to_arrays
 
-__all__ = ["KEYFRAME_FORMAT", "Keyframe", "KeyframeClock", "SessionState", "keyframe_from_arrays",
-           "keyframe_to_arrays", "makes_model"]
+__all__ = ["KEYFRAME_FORMAT", "Keyframe", "KeyframeClock", "KeyframeFormatError", "SessionState",
+           "keyframe_from_arrays", "keyframe_to_arrays", "makes_model"]
 
 #: Version of the keyframe's own arrays (the snapshot's have theirs: ``snapshot_format``).
 KEYFRAME_FORMAT = 1
 _FORMAT, _SESSION = "keyframe_format", "keyframe_session_json"
+
+
+class KeyframeFormatError(ValueError):
+    """A keyframe in another layout than this code reads (written by an older or newer palpate)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,10 +138,14 @@ def keyframe_to_arrays(keyframe: Keyframe) -> dict[str, np.ndarray]:
 
 
 def keyframe_from_arrays(arrays: Mapping[str, np.ndarray]) -> Keyframe:
-    """The :class:`Keyframe` of :func:`keyframe_to_arrays`; ``ValueError`` naming what is wrong."""
-    version = np.asarray(arrays.get(_FORMAT, np.zeros(0)))
-    if version.shape != (1,) or version.dtype != np.int64 or version[0] != KEYFRAME_FORMAT:
-        raise ValueError(f"keyframe format must be [{KEYFRAME_FORMAT}] (int64), got {version.tolist()}")
+    """The :class:`Keyframe` of :func:`keyframe_to_arrays`; ``ValueError`` naming what is wrong
+    (:class:`KeyframeFormatError` for a keyframe of another format)."""
+    for name, expected in ((_FORMAT, KEYFRAME_FORMAT), ("snapshot_format", SNAPSHOT_FORMAT)):
+        version = np.asarray(arrays.get(name, np.zeros(0)))
+        if version.shape != (1,) or version.dtype != np.int64:
+            raise ValueError(f"keyframe {name} must be one int64, got {version.tolist()}")
+        if version[0] != expected:
+            raise KeyframeFormatError(f"its {name} is {version[0]}, this palpate reads {expected}")
     text = np.asarray(arrays.get(_SESSION, np.zeros(0, dtype=np.float64)))
     if text.dtype != np.uint8 or text.ndim != 1:
         raise ValueError("keyframe lacks its session state (uint8 JSON text)")

@@ -36,7 +36,7 @@ from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
-__all__ = ["CHUNK_SIZE", "Message", "RecordingInfo", "McapWriter", "message_definition", "read_info",
+__all__ = ["CHUNK_SIZE", "Message", "Recording", "RecordingInfo", "McapWriter", "message_definition", "read_info",
            "read_messages", "recording_files"]
 
 #: Chunk size of the writer: what a SIGKILL can lose at most.
@@ -200,6 +200,75 @@ def recording_files(path: str | os.PathLike) -> list[Path]:
     return files
 
 
+class Recording:
+    """An open recording (a file or a bag folder): each file's index read once, for many reads.
+
+    Reading a file's summary (its chunk index) is most of the cost of a small read of a long
+    recording (~0.5 s for a 10-minute one), so a seek that reads the keyframes, the models and
+    the first and last applied records opens the recording once.  Reads may interleave
+    (one iteration inside another): the indexed reader seeks before each chunk it reads.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self.files = recording_files(path)
+        self._opened: dict[Path, tuple[IO[bytes], Any, Any]] = {}
+
+    def _open(self, file: Path) -> tuple[IO[bytes], Any, Any]:
+        """(stream, indexed reader, summary or None) of ``file``."""
+        if file not in self._opened:
+            if not _starts_like_mcap(file):
+                raise ValueError(f"recording {file} is not an MCAP file (no MCAP magic at its start)")
+            stream = open(file, "rb")
+            reader = make_reader(stream)
+            try:
+                summary = reader.get_summary()
+            except (McapError, EOFError, ValueError, KeyError, OSError, struct.error):
+                summary = None  # no footer: the writer was killed, or the file was cut short
+            self._opened[file] = (stream, reader, summary)
+        return self._opened[file]
+
+    def summaries(self) -> Iterator[tuple[Path, Any]]:
+        """Each file with its summary section (None: truncated)."""
+        for file in self.files:
+            yield file, self._open(file)[2]
+
+    def messages(self, *, topics: set[str] | None = None, report: dict[str, Any] | None = None,
+                 starting_at: int | None = None, ending_before: int | None = None) -> Iterator[Message]:
+        """See :func:`read_messages`."""
+        report = {} if report is None else report
+        report["truncated"] = False
+        for file in self.files:
+            stream, reader, summary = self._open(file)
+            if summary is None:
+                report["truncated"] = True
+                with open(file, "rb") as own:  # a stream of its own: a streamed read cannot interleave
+                    for message in _stream_messages(own, topics):
+                        if (starting_at is None or message.log_time >= starting_at) and (
+                                ending_before is None or message.log_time < ending_before):
+                            yield message
+                continue
+            try:
+                for schema, channel, message in reader.iter_messages(
+                        topics=sorted(topics) if topics else None, log_time_order=True,
+                        starting_at=starting_at, ending_before=ending_before):
+                    yield Message(channel.topic, _type_name(schema), message.data, message.log_time,
+                                  message.publish_time)
+            except (McapError, EOFError, ValueError, KeyError, struct.error) as error:
+                raise ValueError(f"recording {file} is corrupt: {type(error).__name__}: {error}") from None
+
+    def close(self) -> None:
+        for stream, _, _ in self._opened.values():
+            stream.close()
+        self._opened.clear()
+
+    def __enter__(self) -> "Recording":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def read_messages(path: str | os.PathLike, *, topics: set[str] | None = None,
                   report: dict[str, Any] | None = None, starting_at: int | None = None,
                   ending_before: int | None = None) -> Iterator[Message]:
@@ -209,47 +278,11 @@ def read_messages(path: str | os.PathLike, *, topics: set[str] | None = None,
     A complete file is read through its index (only the chunks that can hold the topics and
     times asked for); a truncated one (a killed recorder) is streamed up to its last complete
     chunk and ``report["truncated"]`` is set.  Raises ``ValueError`` for a missing file or one
-    that is not MCAP.
+    that is not MCAP.  Many reads of one recording: :class:`Recording`.
     """
-    report = {} if report is None else report
-    report["truncated"] = False
-    for file in recording_files(path):
-        part: dict[str, Any] = {}
-        yield from _read_file(file, topics, part, starting_at, ending_before)
-        report["truncated"] = report["truncated"] or part["truncated"]
-
-
-def _read_file(path: Path, topics: set[str] | None, report: dict[str, Any], starting_at: int | None,
-               ending_before: int | None) -> Iterator[Message]:
-    if not _starts_like_mcap(path):
-        raise ValueError(f"recording {path} is not an MCAP file (no MCAP magic at its start)")
-    with open(path, "rb") as stream:
-        summary = _summary(stream)
-        report["truncated"] = summary is None
-        stream.seek(0)
-        if summary is None:
-            for message in _stream_messages(stream, topics):
-                if (starting_at is None or message.log_time >= starting_at) and (
-                        ending_before is None or message.log_time < ending_before):
-                    yield message
-            return
-        reader = make_reader(stream)
-        try:
-            for schema, channel, message in reader.iter_messages(
-                    topics=sorted(topics) if topics else None, log_time_order=True,
-                    starting_at=starting_at, ending_before=ending_before):
-                yield Message(channel.topic, _type_name(schema), message.data, message.log_time,
-                              message.publish_time)
-        except (McapError, EOFError, ValueError, KeyError, struct.error) as error:
-            raise ValueError(f"recording {path} is corrupt: {type(error).__name__}: {error}") from None
-
-
-def _summary(stream: IO[bytes]) -> Any:
-    """The file's summary section, or None (no footer: the writer was killed, or the file was cut short)."""
-    try:
-        return make_reader(stream).get_summary()
-    except (McapError, EOFError, ValueError, KeyError, OSError, struct.error):
-        return None
+    with Recording(path) as recording:
+        yield from recording.messages(topics=topics, report=report, starting_at=starting_at,
+                                      ending_before=ending_before)
 
 
 def _type_name(schema: Any) -> str:
@@ -289,40 +322,40 @@ class RecordingInfo:
         return (self.end_ns - self.start_ns) * 1e-9 if self.end_ns > self.start_ns else 0.0
 
 
-def read_info(path: str | os.PathLike) -> RecordingInfo:
+def read_info(path: "str | os.PathLike | Recording") -> RecordingInfo:
     """Topics with their types and message counts, and the time span, of a recording.
 
     An indexed file answers from its summary's statistics without reading a message; a
     truncated one (or one without statistics) is read through.
     """
-    report: dict[str, Any] = {"truncated": False}
+    recording = path if isinstance(path, Recording) else Recording(path)
+    truncated = False
     counts: Counter[str] = Counter()
     types: dict[str, str] = {}
     start = end = None
-    for file in recording_files(path):
-        statistics = None
-        if not _starts_like_mcap(file):
-            raise ValueError(f"recording {file} is not an MCAP file (no MCAP magic at its start)")
-        with open(file, "rb") as stream:
-            summary = _summary(stream)
-        if summary is not None and summary.statistics is not None:
-            statistics = summary.statistics
-        if statistics is None:
-            part: dict[str, Any] = {}
-            for message in _read_file(file, None, part, None, None):
-                counts[message.topic] += 1
-                types[message.topic] = message.type_name
-                start = message.log_time if start is None else min(start, message.log_time)
-                end = message.log_time if end is None else max(end, message.log_time)
-            report["truncated"] = report["truncated"] or part["truncated"]
-            continue
-        for channel_id, count in statistics.channel_message_counts.items():
-            channel = summary.channels[channel_id]
-            counts[channel.topic] += count
-            types[channel.topic] = _type_name(summary.schemas.get(channel.schema_id))
-        if statistics.message_count:
-            start = statistics.message_start_time if start is None else min(start, statistics.message_start_time)
-            end = statistics.message_end_time if end is None else max(end, statistics.message_end_time)
-    return RecordingInfo(str(path), bool(report["truncated"]),
+    try:
+        for file, summary in recording.summaries():
+            statistics = summary.statistics if summary is not None else None
+            if statistics is None:
+                part: dict[str, Any] = {}
+                with Recording(file) as single:
+                    for message in single.messages(report=part):
+                        counts[message.topic] += 1
+                        types[message.topic] = message.type_name
+                        start = message.log_time if start is None else min(start, message.log_time)
+                        end = message.log_time if end is None else max(end, message.log_time)
+                truncated = truncated or part["truncated"]
+                continue
+            for channel_id, count in statistics.channel_message_counts.items():
+                channel = summary.channels[channel_id]
+                counts[channel.topic] += count
+                types[channel.topic] = _type_name(summary.schemas.get(channel.schema_id))
+            if statistics.message_count:
+                start = statistics.message_start_time if start is None else min(start, statistics.message_start_time)
+                end = statistics.message_end_time if end is None else max(end, statistics.message_end_time)
+    finally:
+        if recording is not path:
+            recording.close()
+    return RecordingInfo(str(recording.path), truncated,
                          {topic: (types[topic], counts[topic]) for topic in sorted(counts) if counts[topic]},
                          start or 0, end or 0)

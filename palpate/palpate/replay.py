@@ -34,7 +34,7 @@ from dual_model_sim.solver import Simulation
 from msgs_py import codecs, names
 from msgs_py.model_file import DualModel
 
-from .recording import read_info, read_messages
+from .recording import Recording, read_info
 from .seek import APPLIED_TOPIC, KEYFRAME_TOPIC, LEAD_NS, ReplayPlan, applied_record, decode, plan_replay
 
 __all__ = ["APPLIED_TOPIC", "KEYFRAME_TOPIC", "ReplayPlan", "ReplayResult", "TOLERANCE_M", "info", "plan_replay",
@@ -144,11 +144,22 @@ def run_replay(plan: ReplayPlan, *, on_frame: OnFrame | None = None) -> ReplayRe
     comparer = _Comparer(result, plan.began)
     sim: Simulation | None = plan.simulation
     model: DualModel | None = None if plan.keyframe is None else index.model(plan.keyframe.model_version)
+    report: dict[str, Any] = {}
+    with index:
+        _replay_steps(plan, sim, model, comparer, on_frame, report)
+    comparer.finish()
+    result.truncated = result.truncated or bool(report.get("truncated"))
+    result.seconds = time.perf_counter() - plan.began
+    return result
+
+
+def _replay_steps(plan: ReplayPlan, sim: Simulation | None, model: DualModel | None, comparer: _Comparer,
+                  on_frame: OnFrame | None, report: dict[str, Any]) -> None:
+    index, start, result = plan.index, plan.start, comparer.result
     expected = start.step + 1 if start.keyframe else start.step  # the next record to step
     started = False
-    report: dict[str, Any] = {}
-    for message in read_messages(index.path, topics={APPLIED_TOPIC, names.PARTICLE_POSES}, report=report,
-                                 starting_at=max(index.start_ns, start.log_time - LEAD_NS)):
+    for message in index.recording.messages(topics={APPLIED_TOPIC, names.PARTICLE_POSES}, report=report,
+                                            starting_at=max(index.start_ns, start.log_time - LEAD_NS)):
         if message.topic == names.PARTICLE_POSES:
             frame = codecs.poses_from_msg(decode(message, PointCloud2))
             comparer.on_recorded((int(frame.stamp.sec), int(frame.stamp.nanosec)),
@@ -183,10 +194,6 @@ def run_replay(plan: ReplayPlan, *, on_frame: OnFrame | None = None) -> ReplayRe
         comparer.on_computed(tuple(record["stamp"]), sim.positions.astype(np.float32))
         if on_frame is not None:
             on_frame(step, model, sim.positions, sim.orientations)
-    comparer.finish()
-    result.truncated = result.truncated or bool(report.get("truncated"))
-    result.seconds = time.perf_counter() - plan.began
-    return result
 
 
 def replay_recording(path: str | Path, *, from_s: float | None = None, from_step: int | None = None,
@@ -219,15 +226,16 @@ def replay(argv: Sequence[str] | None = None) -> int:
 
             return publish_recording(Path(args.recording))  # every input, from the first: no start needed
         plan = plan_replay(args.recording, from_s=args.from_s, from_step=args.from_step)
-        print(_start_line(plan), file=sys.stderr)
-        if args.publish:
-            from .replay_live import publish_recording
+        with plan.index:
+            print(_start_line(plan), file=sys.stderr)
+            if args.publish:
+                from .replay_live import publish_recording
 
-            return publish_recording(plan.index.path, plan=plan)
-        on_frame = None
-        if args.rrd:
-            on_frame, finish, abort = _rrd_writer(Path(args.rrd))
-        result = run_replay(plan, on_frame=on_frame)
+                return publish_recording(plan.index.path, plan=plan)
+            on_frame = None
+            if args.rrd:
+                on_frame, finish, abort = _rrd_writer(Path(args.rrd))
+            result = run_replay(plan, on_frame=on_frame)
         if finish is not None:
             finish()
     except ValueError as error:
@@ -290,14 +298,19 @@ def _rrd_writer(output: Path):
 def info(path: str | Path) -> str:
     """A short table: topics, message counts, duration, model versions, applied events, keyframes."""
     path = Path(path)
-    summary = read_info(path)
+    with Recording(path) as recording:
+        return _info(recording)
+
+
+def _info(recording: Recording) -> str:
+    path, summary = recording.path, read_info(recording)
     lines = [f"recording  {path}" + ("  (truncated: its recorder was killed)" if summary.truncated else ""),
              f"duration   {summary.duration_s:.2f} s", "", f"{'topic':<40} {'type':<48} {'messages':>8}"]
     lines += [f"{topic:<40} {type_name:<48} {count:>8}" for topic, (type_name, count) in summary.topics.items()]
     versions: list[int] = []
     events: dict[str, int] = {}
     keyframes: list[str] = []
-    for message in read_messages(path, topics={names.DUAL_MODEL, APPLIED_TOPIC, KEYFRAME_TOPIC}):
+    for message in recording.messages(topics={names.DUAL_MODEL, APPLIED_TOPIC, KEYFRAME_TOPIC}):
         if message.topic == names.DUAL_MODEL:
             label = codecs.model_version_from_msg(decode(message, UInt8MultiArray))
             if label is not None and label not in versions:

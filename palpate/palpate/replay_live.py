@@ -46,7 +46,7 @@ def publish_recording(path: Path, *, plan: ReplayPlan | None = None, speed: floa
         messages = list(read_messages(path, topics=set(INPUT_TOPICS)))
         lead: list[tuple[str, object]] = []
     else:
-        messages = list(read_messages(path, topics=set(INPUT_TOPICS), starting_at=plan.start.log_time + 1))
+        messages = list(plan.index.recording.messages(topics=set(INPUT_TOPICS), starting_at=plan.start.log_time + 1))
         lead = [(names.DUAL_MODEL, plan.index.model_message(plan.start.model_version).data), *_touches(plan)]
     if not messages and not lead:
         raise ValueError(f"recording {path} has no messages on {list(INPUT_TOPICS)} to publish")

@@ -26,12 +26,12 @@ from typing import Any
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import String, UInt8MultiArray
 
-from dual_model_sim.keyframes import Keyframe, keyframe_from_arrays
+from dual_model_sim.keyframes import Keyframe, KeyframeFormatError, keyframe_from_arrays
 from dual_model_sim.solver import Simulation
 from msgs_py import codecs, names
 from msgs_py.model_file import DualModel
 
-from .recording import Message, read_info, read_messages
+from .recording import Message, Recording, read_info
 
 __all__ = ["APPLIED_TOPIC", "KEYFRAME_TOPIC", "RecordingIndex", "ReplayPlan", "StartPoint", "applied_record", "decode",
            "index_recording", "plan_replay"]
@@ -79,8 +79,10 @@ class StartPoint:
 
 @dataclass
 class RecordingIndex:
-    """A recording's start points and models (see the module docstring)."""
+    """A recording's start points and models (see the module docstring), and the recording,
+    open (:meth:`close`, or use it as a context manager)."""
 
+    recording: Recording
     path: Path
     start_ns: int
     end_ns: int
@@ -91,6 +93,15 @@ class RecordingIndex:
     last_step: int | None
     model_times: dict[int, int] = field(default_factory=dict)  # version -> log time of its /dual_model
     _models: dict[int, DualModel] = field(default_factory=dict, repr=False)
+
+    def close(self) -> None:
+        self.recording.close()
+
+    def __enter__(self) -> "RecordingIndex":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def seconds(self, log_time: int) -> float:
         """Seconds of ``log_time`` from the recording's first message."""
@@ -150,8 +161,8 @@ class RecordingIndex:
             held = ", ".join(str(v) for v in sorted(self.model_times)) or "none"
             raise ValueError(f"model version {version} is not in recording {self.path} (it holds: {held})")
         log_time = self.model_times[version]
-        for message in read_messages(self.path, topics={names.DUAL_MODEL}, starting_at=log_time,
-                                     ending_before=log_time + 1):
+        for message in self.recording.messages(topics={names.DUAL_MODEL}, starting_at=log_time,
+                                               ending_before=log_time + 1):
             if codecs.model_version_from_msg(decode(message, UInt8MultiArray)) == version:
                 return message
         raise ValueError(f"recording {self.path}: the /dual_model message of version {version} went missing")
@@ -171,8 +182,8 @@ class RecordingIndex:
         """The keyframe of ``point``, decoded and checked against its model; ``ValueError``
         naming it and the problem (corrupt, truncated, another model or particle count)."""
         where = f"keyframe of step {point.step} ({self.seconds(point.log_time):.2f} s into {self.path})"
-        for message in read_messages(self.path, topics={KEYFRAME_TOPIC}, starting_at=point.log_time,
-                                     ending_before=point.log_time + 1):
+        for message in self.recording.messages(topics={KEYFRAME_TOPIC}, starting_at=point.log_time,
+                                               ending_before=point.log_time + 1):
             try:
                 payload = codecs.keyframe_from_msg(decode(message, UInt8MultiArray))
             except ValueError as error:
@@ -181,6 +192,8 @@ class RecordingIndex:
                 continue
             try:
                 keyframe = keyframe_from_arrays(payload.arrays)
+            except KeyframeFormatError as error:
+                raise ValueError(f"{where} was written by another palpate: {error}") from None
             except ValueError as error:
                 raise ValueError(f"{where} is corrupt: {error}") from None
             if (keyframe.step, keyframe.model_version) != (payload.step, payload.model_version):
@@ -198,28 +211,37 @@ class RecordingIndex:
 
 
 def index_recording(path: str | Path) -> RecordingIndex:
-    """The start points, models and time span of a recording (``ValueError``: not a recording)."""
-    path = Path(path)
-    info = read_info(path)
+    """The start points, models and time span of a recording, which it keeps open
+    (``ValueError``: not a recording)."""
+    recording = Recording(path)
+    try:
+        return _index(recording)
+    except BaseException:
+        recording.close()
+        raise
+
+
+def _index(recording: Recording) -> RecordingIndex:
+    path = recording.path
+    info = read_info(recording)
     missing = [topic for topic in (names.DUAL_MODEL, APPLIED_TOPIC, names.PARTICLE_POSES) if topic not in info.topics]
     if missing:
         raise ValueError(f"recording {path} has no messages on {missing}; replay needs the model, the sim's "
                          f"applied events and the poses (record with `palpate record` while the sim runs)")
-    report: dict[str, Any] = {}
     model_times: dict[int, int] = {}
-    for message in read_messages(path, topics={names.DUAL_MODEL}, report=report):
+    for message in recording.messages(topics={names.DUAL_MODEL}):
         version = codecs.model_version_from_msg(decode(message, UInt8MultiArray))
         if version is not None:
             model_times.setdefault(version, message.log_time)
     keyframes = []
-    for message in read_messages(path, topics={KEYFRAME_TOPIC}):
+    for message in recording.messages(topics={KEYFRAME_TOPIC}):
         try:
             version, step = codecs.keyframe_label_from_msg(decode(message, UInt8MultiArray))
         except ValueError as error:
             seconds = (message.log_time - info.start_ns) * 1e-9
             raise ValueError(f"recording {path}: the keyframe at {seconds:.2f} s is corrupt: {error}") from None
         keyframes.append(StartPoint(step, version, message.log_time, True, len(message.data)))
-    with closing(_applied(path)) as records:
+    with closing(_applied(recording)) as records:
         first = next(records, None)
     first_step = None
     if first is not None:
@@ -229,16 +251,16 @@ def index_recording(path: str | Path) -> RecordingIndex:
             first_step = StartPoint(record["step"], int(makes[0][1]), message.log_time, False)
     last = None
     for starting_at in (max(info.start_ns, info.end_ns - _TAIL_NS), None):  # the tail, else all of it
-        for _, record in _applied(path, starting_at=starting_at):
+        for _, record in _applied(recording, starting_at=starting_at):
             last = record["step"]
         if last is not None or first is None:
             break
-    return RecordingIndex(path, info.start_ns, info.end_ns, info.truncated, keyframes, first_step,
+    return RecordingIndex(recording, path, info.start_ns, info.end_ns, info.truncated, keyframes, first_step,
                           None if first is None else first[1]["step"], last, model_times)
 
 
-def _applied(path: Path, *, starting_at: int | None = None) -> Iterator[tuple[Message, dict[str, Any]]]:
-    for message in read_messages(path, topics={APPLIED_TOPIC}, starting_at=starting_at):
+def _applied(recording: Recording, *, starting_at: int | None = None) -> Iterator[tuple[Message, dict[str, Any]]]:
+    for message in recording.messages(topics={APPLIED_TOPIC}, starting_at=starting_at):
         yield message, applied_record(message)
 
 
@@ -256,10 +278,18 @@ class ReplayPlan:
 
 def plan_replay(path: str | Path, *, from_s: float | None = None, from_step: int | None = None) -> ReplayPlan:
     """Index ``path`` and pick its start (the first, or the last at or before ``from_s`` seconds
-    / step ``from_step``); ``ValueError`` naming the problem, before anything is replayed."""
+    / step ``from_step``); ``ValueError`` naming the problem, before anything is replayed.
+    The plan keeps the recording open: ``plan.index.close()`` (run_replay does, at its end)."""
     began = time.perf_counter()
     index = index_recording(path)
-    start = index.choose(from_s=from_s, from_step=from_step)
+    try:
+        return _plan(index, index.choose(from_s=from_s, from_step=from_step), began)
+    except BaseException:
+        index.close()
+        raise
+
+
+def _plan(index: RecordingIndex, start: StartPoint, began: float) -> ReplayPlan:
     if not start.keyframe:
         index.model(start.model_version)  # fails now, not mid-replay
         return ReplayPlan(index, start, None, None, began)
