@@ -437,6 +437,22 @@ def test_publish_from_a_keyframe_sends_its_model_and_its_touches_and_pins(late, 
     assert all(e.model_version == late["second"].version for e in events)
 
 
+def test_publish_without_a_start_sends_every_recorded_input(late, ros):
+    from palpate.replay_live import publish_recording
+
+    recorded = recording.read_info(late["path"]).topics[names.TOUCH][1]
+    touches = subscribe(ros, InteractiveMarkerFeedback, names.TOUCH, qos.TOUCH)
+    ros.spin_until(lambda: ros.node.count_publishers(names.TOUCH) == 0, what="no other publisher")
+    done = threading.Event()
+    thread = threading.Thread(target=lambda: (publish_recording(late["path"], speed=20.0, context=ros.context),
+                                              done.set()), daemon=True)
+    thread.start()
+    ros.spin_until(lambda: done.is_set() and len(touches) >= recorded, timeout_s=20, what="every input",
+                   detail=lambda: f"{len(touches)} of {recorded}")
+    thread.join(timeout=5)
+    assert len(touches) == recorded
+
+
 def _as_rosbag2(source: Path, folder: Path) -> Path:
     """The recording as rosbag2's MCAP storage writes it: a bag folder (``metadata.yaml``,
     ``<name>_0.mcap``), messages decoded and encoded again by mcap-ros2-support's own CDR

@@ -61,7 +61,8 @@ def publish_recording(path: Path, *, plan: ReplayPlan | None = None, speed: floa
     first = plan.start.log_time if plan is not None else messages[0].log_time
     sent = 0
     try:
-        _wait_for_readers(publishers[names.TOUCH] if len(lead) > 1 else None)
+        touches = len(lead) > 1 or any(message.topic == names.TOUCH for message in messages)
+        _wait_for_readers(publishers[names.TOUCH] if touches else None)
         start = time.monotonic()
         for topic, data in lead:
             publishers[topic].publish(data)
@@ -87,8 +88,8 @@ def publish_recording(path: Path, *, plan: ReplayPlan | None = None, speed: floa
 
 
 def _wait_for_readers(publisher: object | None, timeout_s: float = _MATCH_TIMEOUT_S) -> None:
-    """Wait (bounded) until ``publisher`` has a reader: the keyframe's touches go out at once, and
-    ``/touch`` is volatile, so a message sent before discovery matched the sim would be lost."""
+    """Wait (bounded) until ``publisher`` has a reader: ``/touch`` is volatile, so a touch sent
+    before discovery matched the sim would be lost (the keyframe's go out at once)."""
     deadline = time.monotonic() + timeout_s
     while publisher is not None and publisher.get_subscription_count() == 0 and time.monotonic() < deadline:
         time.sleep(0.05)
