@@ -47,6 +47,11 @@ MAX_STEP_FRACTION = 0.5
 CONTACT_INFLUENCES = 8
 #: Candidate reach allowance: a vertex's skinned distance from its bone may grow this much.
 REACH_SLACK = 1.5
+#: κ of the sub-particle compliance: the particles near a contact indent like a flat punch of
+#: radius κ L (L = their size); fitted once on the block (docs/simulation.md, "Probes").
+LOCAL_SPREAD = 0.68
+#: Share of the gap to the sub-particle depth's new value closed per step (it settles in ~10).
+LOCAL_RELAXATION = 0.25
 
 
 def _vector(value, name: str, probe_id: str) -> np.ndarray:
@@ -108,6 +113,16 @@ class ProbeSet:
         self._rank = rank
         self._rest = rest
         self._mesh: tuple | None = None  # built on the first probe
+        self._volume = np.zeros(rest.shape[0])
+        self._moduli = np.zeros(rest.shape[0])
+        self._poisson = 0.0
+
+    def set_material(self, volume: np.ndarray, moduli: np.ndarray, poisson_ratio: float) -> None:
+        """Particle volumes (P,) m³ and Young's moduli (P,) Pa (model order), and ν: what the
+        sub-particle compliance reads."""
+        self._volume = np.asarray(volume, dtype=np.float64)
+        self._moduli = np.broadcast_to(np.asarray(moduli, dtype=np.float64), self._volume.shape)
+        self._poisson = float(poisson_ratio)
 
     # ------------------------------------------------------------------ the surface
 
@@ -241,10 +256,13 @@ class ProbeSet:
                             normal=np.ascontiguousarray(normals[vertices]), probe=owner,
                             stick=stick, sticking=sticking, touching=np.zeros(len(vertices), dtype=np.uint8))
         q = len(states)
+        local = np.array([s.local_depth for s in states])
+        radius1 = np.array([s.current_radius for s in states])
         probes = Probes(tip0=tip0, tip1=np.array([s.current for s in states]), axis0=axis0,
                         axis1=np.array([s.current_axis for s in states]),
-                        length=np.array([s.length for s in states]), radius0=radius0,
-                        radius1=np.array([s.current_radius for s in states]),
+                        length=np.array([s.length for s in states]),
+                        radius0=np.maximum(radius0 - local, 0.25 * radius0),
+                        radius1=np.maximum(radius1 - local, 0.25 * radius1),
                         friction=np.array([s.friction for s in states]), tip=np.zeros((q, 3)),
                         end=np.zeros((q, 3)), radius=np.zeros(q), force=np.zeros((q, 3)))
         self._last = (states, rows, vertices)
@@ -280,16 +298,50 @@ class ProbeSet:
     def finish(self, contacts: Contacts, probes: Probes) -> None:
         """Read the step's forces and the vertices that stick back into the probes."""
         states, rows, vertices = self._last
+        bones, weights = self._surface()[:2]
         start = 0
         for p, near in rows:
             state = states[p]
             self.forces[state.probe_id] = probes.force[p].copy()
             stop = start + len(near)
+            touched = near[contacts.touching[start:stop] == 1]
+            target = self._local_depth(state, float(np.linalg.norm(probes.force[p])),
+                                       bones[touched], weights[touched])
+            state.local_depth += LOCAL_RELAXATION * (target - state.local_depth)
             if state.friction > 0.0:
                 held = np.nonzero(contacts.sticking[start:stop])[0]
                 state.stick_vertex = near[held].astype(np.int64)
                 state.stick_point = contacts.stick[start:stop][held].copy()
             start = stop
+
+    def _local_depth(self, state: ProbeState, force: float, bones: np.ndarray, weights: np.ndarray) -> float:
+        """The indentation under the probe that the particles cannot show, m (0 without contact).
+
+        Particles of size L resolve no deformation finer than themselves: pressed through
+        the skinning, the patch under the probe moves like a flat punch of radius b = κ L
+        (:data:`LOCAL_SPREAD`), whose near field gives F / (2 E* b); a sphere of radius R
+        carrying F on a half-space sinks (Hertz) a²/R = F / ((4/3) E* a) with
+        a = (3 F R / (4 E*))^(1/3).  The difference, where positive, is what the surface
+        gives beyond the particles, so the probe acts on the skinned surface that much
+        less deep: F / (2 E*) · (3 / (2 a) − 1 / b), E* = E / (1 − ν²) of the touched
+        particles (weighted by the skinning weights), L the cube root of their volume.
+        Fine particles (b ≥ 2a/3) need none.
+        """
+        if force <= 0.0 or bones.size == 0:
+            return 0.0
+        share = weights.ravel()
+        particles = bones.ravel()
+        total = float(share.sum())
+        if total <= 0.0:
+            return 0.0
+        size = (float(share @ self._volume[particles]) / total) ** (1.0 / 3.0)
+        modulus = float(share @ self._moduli[particles]) / total
+        if not (size > 0.0 and modulus > 0.0):
+            return 0.0
+        plane = modulus / (1.0 - self._poisson ** 2)
+        a = (3.0 * force * state.radius / (4.0 * plane)) ** (1.0 / 3.0)
+        depth = force / (2.0 * plane) * (1.5 / a - 1.0 / (LOCAL_SPREAD * size))
+        return min(max(depth, 0.0), 0.5 * state.radius)
 
     def restore(self, probes) -> None:
         self._surface()

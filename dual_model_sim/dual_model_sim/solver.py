@@ -406,6 +406,8 @@ class Simulation:
             weight=weight, weight_sum=weight_sum)
         self._groups_by_threads = {t: self._groups._replace(split=split)
                                    for t, split in self._splits.items()}
+        self._probe_set.set_material(self._mass_model / DENSITY_KG_M3, materials.particle_moduli(self.model, prm),
+                                     nu)
         self._volume_term = None
         if nu > 0.0:
             if self._volume_shape is None:

@@ -84,6 +84,10 @@ class ProbeState:
     current_radius : float
         m: the radius the contact acts with now; a probe that begins overlapping the
         surface starts at its clearance and grows to ``radius`` at the speed limit.
+    local_depth : float
+        m: how far the surface under the probe gives beyond what the particles show (the
+        sub-particle compliance of :mod:`dual_model_sim.contact`); the contact acts with the
+        radius ``current_radius - local_depth`` on the skinned surface.
     stick_vertex : (k,) int64
         Friction only: the surface vertices sticking to the probe.
     stick_point : (k, 3) float64
@@ -99,6 +103,7 @@ class ProbeState:
     current: np.ndarray
     current_axis: np.ndarray
     current_radius: float
+    local_depth: float = 0.0
     stick_vertex: np.ndarray | None = None
     stick_point: np.ndarray | None = None
 
@@ -120,7 +125,8 @@ class ProbeState:
     def to_json(self) -> dict:
         """The scalars and vectors as JSON-able values (floats round-trip exactly)."""
         out = {"probe_id": self.probe_id, "radius": self.radius, "length": self.length,
-               "friction": self.friction, "current_radius": self.current_radius}
+               "friction": self.friction, "current_radius": self.current_radius,
+               "local_depth": self.local_depth}
         out.update({name: [float(c) for c in getattr(self, name)] for name in self._VECTORS})
         return out
 
@@ -128,7 +134,8 @@ class ProbeState:
     def from_json(cls, item: dict, arrays: dict) -> "ProbeState":
         """The inverse of :meth:`to_json` with the ragged ``arrays`` (``ValueError`` if malformed)."""
         try:
-            scalars = {name: float(item[name]) for name in ("radius", "length", "friction", "current_radius")}
+            scalars = {name: float(item[name]) for name in ("radius", "length", "friction", "current_radius",
+                                                         "local_depth")}
             vectors = {name: np.array(item[name], dtype=np.float64) for name in cls._VECTORS}
             probe_id = item["probe_id"]
         except (KeyError, TypeError, ValueError) as error:
