@@ -6,7 +6,8 @@ touch event or names what is wrong with it, :meth:`SimSession.offer_model` hands
 new model message to the preparer, :meth:`SimSession.request_clear_pins` /
 :meth:`SimSession.request_reset` set flags.  :meth:`SimSession.step` is the one place
 that mutates the simulation: it ends the touches that timed out, swaps a prepared
-model in (carrying the pins over), applies the queued events and steps.
+model in (carrying the pins over), applies the queued events and the probes'
+(:mod:`dual_model_sim.probe_session`) and steps.
 
 The preparer (:meth:`SimSession.start`, thread ``sim-prepare``) decodes each new
 model and builds its simulation off the step, so that a cut's new version (tens of
@@ -41,6 +42,7 @@ from msgs_py.values import BEGIN, CLICK, END, KEEP_ALIVE, MOVE, PIN, UNPIN, Touc
 from . import materials
 from .keyframes import Keyframe, SessionState
 from .params import SolverParams
+from .probe_session import ProbeSession
 from .solver import TouchState
 
 __all__ = ["MAX_PINS_FILE_BYTES", "PINS_FORMAT", "PIN_WRITE_INTERVAL_S", "Frame", "PinsFile", "SimSession",
@@ -333,6 +335,8 @@ class SimSession:
         self._report = report if report is not None else (
             lambda kind, detail: self._log.warning(f"ignored bad input [{kind}]: {detail}"))
         self._clock = clock
+        #: The probes (``/probes``): admitted by the handlers, applied by :meth:`step`.
+        self.probes = ProbeSession(frame_id=frame_id, queue_size=queue_size, report=self._report, log=self._log)
 
         # -- shared between the handlers (any thread), the preparer and the step
         self._lock = threading.Lock()
@@ -601,6 +605,7 @@ class SimSession:
             self._heard.clear()
             self._pinned.clear()
             self._reset_requested = True
+        self.probes.request_reset()
         return has_model
 
     def _expire_touches(self, now: float) -> None:
@@ -659,6 +664,7 @@ class SimSession:
             self._sim_pins.clear()
         for event in events:
             self._apply(sim, event)
+        self.probes.apply(self._sim, self._applied, new_simulation=pending is not None, reset=reset)
         self._write_pins()
         cpu = time.thread_time()
         self._sim.step()
@@ -894,6 +900,7 @@ class SimSession:
             "pins_write_failures": self._pins_write_failures,
             "touch_timeout_s": self.touch_timeout_s,
             "touches_timed_out": self._timed_out,
+            **self.probes.stats(),
         }
 
 

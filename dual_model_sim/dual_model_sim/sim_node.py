@@ -2,14 +2,16 @@
 
 Topics and services (names in ``msgs_py.names``):
 
-- subscribes ``/dual_model`` (latched ``UInt8MultiArray``) and ``/touch``
-  (``InteractiveMarkerFeedback``);
+- subscribes ``/dual_model`` (latched ``UInt8MultiArray``), ``/touch``
+  (``InteractiveMarkerFeedback``) and ``/probes`` (``MarkerArray`` of SPHERE / CYLINDER
+  markers, ``msgs_py.probes``);
 - publishes ``/particle_poses`` (``PointCloud2``) every step, what the step applied
   (``~/applied``, ``std_msgs/String`` JSON: the exact input of each frame, for recordings
   and ``palpate replay``), the reaction force of every touch and pin
   (``~/touch_force/<id token>``, ``geometry_msgs/WrenchStamped``, stamped like the
-  frame), a keyframe of the sim's whole state every ``keyframe_period_s`` and after each
-  new model (``~/keyframe``, ``std_msgs/UInt8MultiArray``, see
+  frame), the force of every probe (``~/probe_force``, one ``WrenchStamped`` per probe and
+  frame, its ``frame_id`` naming the probe), a keyframe of the sim's whole state every
+  ``keyframe_period_s`` and after each new model (``~/keyframe``, ``std_msgs/UInt8MultiArray``, see
   :mod:`dual_model_sim.keyframes`; with the real solver only) and ``/diagnostics``;
 - serves ``~/clear_pins`` and ``~/reset`` (``std_srvs/Trigger``).
 
@@ -39,14 +41,14 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String, UInt8MultiArray
 from std_srvs.srv import Trigger
-from visualization_msgs.msg import InteractiveMarkerFeedback
+from visualization_msgs.msg import InteractiveMarkerFeedback, MarkerArray
 
 from dual_model_sim import keyframes, materials
 from dual_model_sim import params as solver_params
 from dual_model_sim.params import SolverParams
 from dual_model_sim.session import Frame, PinsFile, SimSession, StepPacer
 from dual_model_sim.solver import Simulation, warm_up
-from msgs_py import codecs, diagnostics, names, qos
+from msgs_py import codecs, diagnostics, names, probes, qos
 from msgs_py.diagnostics import BadInputLog, Level
 from msgs_py.model_file import DualModel
 from msgs_py.node_params import parameter_descriptor as _descriptor
@@ -230,6 +232,9 @@ class SimNode(Node):
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, names.DIAGNOSTICS, qos.DIAGNOSTICS)
         self.create_subscription(UInt8MultiArray, names.DUAL_MODEL, self._on_dual_model, qos.MODEL)
         self.create_subscription(InteractiveMarkerFeedback, names.TOUCH, self._on_touch, qos.TOUCH)
+        self.create_subscription(MarkerArray, names.PROBES, self._on_probes, qos.PROBES)
+        self._probe_force_pub = self.create_publisher(WrenchStamped, names.PROBE_FORCE, qos.PROBE_FORCE)
+        self._probes_live: set[str] = set()
         self.create_service(Trigger, names.CLEAR_PINS, self._handle_clear_pins)
         self.create_service(Trigger, names.RESET, self._handle_reset)
         self._step_timer = self._pacer = None
@@ -357,6 +362,18 @@ class SimNode(Node):
             return
         self.session.on_touch(event)
 
+    def _on_probes(self, msg: MarkerArray) -> None:
+        for marker in msg.markers:  # each on its own: a bad marker leaves the others' probes alone
+            try:
+                command = probes.probe_from_marker(marker)
+            except codecs.NonFiniteError as error:
+                self._bad.report("non_finite_probe", str(error))
+                continue
+            except ValueError as error:
+                self._bad.report("malformed_probe", str(error))
+                continue
+            self.session.probes.on_command(command)
+
     def _handle_clear_pins(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         response.success = True
         response.message = f"released {self.session.request_clear_pins()} pin(s)"
@@ -393,6 +410,7 @@ class SimNode(Node):
             {"step": frame.step, "model_version": frame.version, "stamp": [stamp.sec, stamp.nanosec],
              "calls": list(frame.applied)})))
         self._publish_forces(stamp)
+        self._publish_probe_forces(stamp)
         self._publish_keyframe(frame)
         self.session.record_frame(start, time.perf_counter())
 
@@ -426,6 +444,13 @@ class SimNode(Node):
             if touch_id not in self._declared_force_ids:
                 self.destroy_publisher(self._force_pubs.pop(touch_id))
         self._force_live = set(forces)
+
+    def _publish_probe_forces(self, stamp: Any) -> None:
+        forces = self.session.probes.forces(self.session.simulation)
+        ended = {probe: [0.0, 0.0, 0.0] for probe in self._probes_live - set(forces)}  # one zero: a device sees it end
+        for probe, force in {**forces, **ended}.items():
+            self._probe_force_pub.publish(probes.probe_force_to_msg(probe, force, stamp=stamp, frame_id=self._frame_id))
+        self._probes_live = set(forces)
 
     def destroy_node(self) -> None:
         if self._pacer is not None:
