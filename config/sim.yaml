@@ -23,6 +23,7 @@ palpate_sim:
     solver.iterations: 4                     # shape-matching iterations per sub-step, 1..200
     solver.rotation_iterations: 1            # rotation-extraction iterations, 1..20
     solver.youngs_modulus: 18000.0           # [Pa] material stiffness (passive myocardium), (0, 1e9]
+    solver.poisson_ratio: 0.45                # [1] Poisson's ratio, [0, 0.49]: a volumetric term resists volume change (tissue ~0.45-0.49)
     solver.use_compliances: false            # expert: stiffness from the two compliances below, not youngs_modulus
     solver.shape_compliance: 0.0002          # [s^2] use_compliances only: 0 = rigid groups, larger = softer, 0..10
     solver.damping: 3.0                      # [1/s] velocity damping rate, 0..1000
