@@ -10,6 +10,7 @@ import { Measurements } from './measure.js';
 import { Slices } from './slices.js';
 import { Structures, parseStructures } from './structures.js';
 import { Surface } from './surface.js';
+import { XR } from './xr.js';
 
 const MODEL_MAGIC = 0x4d504c50; // "PLPM" read as little-endian u32
 const POSE_MAGIC = 0x50504c50;  // "PLPP"
@@ -33,8 +34,7 @@ renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(0x101418);
 const camera = new THREE.PerspectiveCamera(45, 1, 0.001, 100);
-camera.up.set(0, 0, 1); // model frame: +Z is up (superior)
-scene.add(camera);
+camera.up.set(0, 0, 1); // model frame: +Z is up (superior); xr.js hangs the camera under its rig
 scene.add(new THREE.HemisphereLight(0xffffff, 0x303040, 1.6));
 const keyLight = new THREE.DirectionalLight(0xffffff, 1.8);
 keyLight.position.set(0.4, 0.6, 1.0);
@@ -688,6 +688,23 @@ document.getElementById('show-all').addEventListener('click', () => structures.s
 document.getElementById('clear-clips').addEventListener('click', () => clip.clear());
 document.getElementById('clear-measurements').addEventListener('click', () => measure.clear());
 
+// -- VR ---------------------------------------------------------------------------------------
+const xr = new XR({
+  renderer, scene, camera, button: document.getElementById('enter-vr'), target: () => view.target, size: () => view.size,
+  pickRay: (origin, direction) => (model ? pickRay(origin, direction) : null),
+  send, newTouchId: (kind) => { const id = `${session}-${kind}-${touchSerial++}`; ownIds.add(id); return id; },
+  nearestOwnPin: (point) => {
+    let best = null, bestD = view.size * 0.1;
+    for (const [id, marker] of markers) {
+      const d = marker.pinned && marker.own ? marker.mesh.position.distanceTo(point) : Infinity;
+      if (d < bestD) { best = id; bestD = d; }
+    }
+    return best;
+  },
+  markTouch: (id, point, pinned) => { if (!serverTouches) setMarker(id, point, pinned); },
+  onExit: () => { placeCamera(); },
+});
+
 // -- frame loop --------------------------------------------------------------------------------
 const frameTimes = [];
 const frameIntervals = []; // the last frames' periods [ms]: what a frame costs (bench/page.py)
@@ -715,8 +732,11 @@ function resize() {
 }
 
 let lastStatus = 0;
+let lastFrame = 0;
 function frame(now) {
   resize();
+  xr.update(lastFrame ? Math.min((now - lastFrame) / 1000, 0.1) : 0);
+  lastFrame = now;
   if (model) {
     clip.update(model.surface);
     measure.update(model.surface, !renderer.xr.isPresenting);
@@ -768,6 +788,11 @@ window.__palpate = {
     showAll: () => structures.showAll(),
     meshes: () => (model ? model.meshes.map((m) => ({ row: m.userData.row, visible: m.visible,
                                                       faces: m.geometry.index.count / 3 })) : []),
+  },
+  xr: {
+    state: () => xr.state(),
+    refresh: () => xr.refresh(),
+    exit: () => xr.exit(),
   },
   slices: {
     state: () => slices.state(),
