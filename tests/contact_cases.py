@@ -35,6 +35,7 @@ import dataclasses
 import hashlib
 import os
 from dataclasses import dataclass
+from collections.abc import Callable
 from functools import lru_cache
 from pathlib import Path
 
@@ -52,6 +53,10 @@ CACHE = ROOT / ".pytest_cache" / "fem_contact"
 MM = 1e-3
 #: Passive myocardium's modulus, the sim's default (``SolverParams.youngs_modulus``), Pa.
 YOUNGS_MODULUS = 18e3
+#: The FE elements' quadrature: selective reduced integration, because full integration locks at
+#: nu = 0.49 (Hertz +11.7 % with 1 mm cells, +6.6 % with 0.5 mm; selective: -1.2 %, +0.8 %;
+#: at nu = 0.45 full +2.1 %, selective -1.2 %; tests/test_fem_reference.py).
+INTEGRATION = "selective"
 #: Heart base slab: voxels (FE nodes) within this distance of the base-most voxel along the long axis.
 BASE_SLAB_M = 8e-3
 #: Width of the Gaussian that smooths the heart's voxels into a surface (its 0.5 level; the
@@ -61,7 +66,8 @@ BASE_SLAB_M = 8e-3
 #: 2 mm moves the level inward by about sigma**2 / radius = 0.17 mm.
 SURFACE_SIGMA_M = 2e-3
 
-__all__ = ["ContactCase", "block", "heart_wall", "cases", "YOUNGS_MODULUS", "BASE_SLAB_M"]
+__all__ = ["ContactCase", "block", "heart_wall", "cases", "fem_force", "label_centre", "YOUNGS_MODULUS",
+           "BASE_SLAB_M", "INTEGRATION"]
 
 
 @dataclass(frozen=True, eq=False)  # eq=False: hashed by identity (lru_cache)
@@ -88,6 +94,8 @@ class ContactCase:
         How many copies of ``fem_mesh`` make the body (4 for a quarter); :meth:`fem_force` unfolds.
     note : str
         What the FE mesh is, in words (for tables).
+    hold : callable
+        ``(k, 3) voxel centres -> (k,) bool``, the rule behind :meth:`held_voxels`.
     """
 
     name: str
@@ -99,7 +107,7 @@ class ContactCase:
     fem_contact_points: np.ndarray | None
     symmetry: int
     note: str
-    _held: object = dataclasses.field(repr=False)
+    hold: Callable[[np.ndarray], np.ndarray] = dataclasses.field(repr=False)
 
     @property
     def mask(self) -> np.ndarray:
@@ -119,7 +127,7 @@ class ContactCase:
         points = np.asarray(voxel_positions, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"voxel_positions must be (k, 3), got shape {points.shape}")
-        return self._held(points)
+        return self.hold(points)
 
     def sphere_start(self, radius: float) -> np.ndarray:
         """Centre of a sphere of ``radius`` touching the FE surface at the press point, metres."""
@@ -135,7 +143,7 @@ class ContactCase:
         ``force``, ``contact_area``, ``area_radius``, ``active_count``) are the whole body's; the
         per-node arrays are the FE mesh's own.
         """
-        return _fem_force(self, float(radius), float(depth), float(poisson_ratio), float(youngs_modulus))
+        return fem_force(self, float(radius), float(depth), float(poisson_ratio), float(youngs_modulus))
 
 
 def cases() -> list[ContactCase]:
@@ -179,7 +187,7 @@ def block() -> ContactCase:
         fem_contact_points=None, symmetry=4,
         note=(f"quarter block, {BLOCK_FINE_CELL_M / MM:g} mm cells within {BLOCK_FINE_M / MM:g} mm "
               f"of the axis and top, 1 mm elsewhere, {3 * len(mesh.nodes)} dofs"),
-        _held=lambda points: points[:, 2] < bottom_layer)
+        hold=lambda points: points[:, 2] < bottom_layer)
 
 
 def _two_cell_edges(fine_extent: float, total: float, fine: float, coarse: float) -> np.ndarray:
@@ -191,51 +199,62 @@ def _two_cell_edges(fine_extent: float, total: float, fine: float, coarse: float
 
 # --- the heart wall -------------------------------------------------------------------------------
 
-#: Graded heart FE grid: cells of about HEART_FINE_M within HEART_FINE_HALF_M of the press point
-#: (along each grid axis), HEART_COARSE_M elsewhere, in whole CT voxels, a cell foreground where
-#: at least half its CT voxels are (``fem_reference.coarsen``'s rule).
-HEART_FINE_M = 1e-3
-HEART_COARSE_M = 3e-3
-HEART_FINE_HALF_M = 10e-3
+#: Graded heart FE grid, ``(reach, cell)`` in metres from the press point outward along each grid
+#: axis: cells of about ``cell`` (whole CT voxels; 0 = one voxel) up to ``reach``, the last level
+#: beyond; a cell is foreground where at least half its CT voxels are (``fem_reference.coarsen``'s
+#: rule). R = 5 mm, 1 mm deep, nu = 0.45: 36.0 mN with 1 mm cells to 10 mm and 3 mm beyond, 36.6
+#: with 2 mm beyond (the far field matters little), 31.8 with the CT's voxels to 6 mm (the
+#: staircase under the sphere does: finer is softer).
+HEART_LEVELS = ((10e-3, 1e-3), (np.inf, 3e-3))
 
 
 @lru_cache(maxsize=1)
 def heart_wall() -> ContactCase | None:
-    """MM-WHS 1002 label 205, base held, pressed on the LV free wall; None without the data.
+    """MM-WHS 1002 label 205, smoothed, base held, pressed on the LV free wall; None without the data.
+
+    The voxels are the label's mask smoothed by a Gaussian of ``SURFACE_SIGMA_M`` and cut at 0.5
+    (its largest piece): the segmentation's own surface has bumps of 0.2-0.8 mm, which under a
+    1 mm press would be pressed instead of the wall. The simulation builds from these voxels too.
 
     The long axis is the voxels' first principal axis, pointing away from the left atrium
     (label 420) towards the apex (bench/material.py's rule); the free wall is the side away from
     the right ventricle (label 600): the press point is where the ray from the long axis,
     mid-way between the base-most and apex-most voxels, along the direction from the RV's
     centre to the LV myocardium's (made normal to the long axis), last crosses the smooth
-    surface (the 0.5 level of the mask smoothed by a Gaussian of ``SURFACE_SIGMA_M``) — the
-    epicardium. The press direction is the inward normal there (that field's gradient).
+    surface (the 0.5 level of that smoothed field, interpolated) — the epicardium. The press direction is the inward normal there (that field's gradient).
 
-    FE: a graded grid of the CT's voxels (``HEART_FINE_M`` cells near the press point,
-    ``HEART_COARSE_M`` elsewhere), its largest 6-connected piece, the base slab's nodes clamped;
+    FE: a graded grid of the CT's voxels (``HEART_LEVELS``: the CT's own voxels near the press
+    point, 3 mm cells far away), its largest 6-connected piece, the base slab's nodes clamped;
     the surface nodes near the press meet the sphere where they project onto the smooth surface.
     """
     if not MMWHS_1002.is_file():
         return None
     full = load_volume(MMWHS_1002, labels=[205])
-    box = ndimage.find_objects(full.mask.astype(np.int8))[0]
-    mask = np.ascontiguousarray(full.mask[box])
-    start = np.array([s.start for s in box])
-    volume = Volume(mask=mask, spacing=full.spacing, origin=full.index_to_physical(start[None])[0],
-                    direction=full.direction, source=f"{MMWHS_1002} label 205",
+    sigma = SURFACE_SIGMA_M / full.spacing
+    pad = np.ceil(4 * sigma).astype(int)
+    box = [(max(s.start - p, 0), min(s.stop + p, n))
+           for s, p, n in zip(ndimage.find_objects(full.mask.astype(np.int8))[0], pad, full.shape)]
+    raw = np.ascontiguousarray(full.mask[tuple(slice(a, b) for a, b in box)])
+    origin = full.index_to_physical(np.array([[a for a, _ in box]]))[0]
+    raw_volume = Volume(mask=raw, spacing=full.spacing, origin=origin, direction=full.direction)
+    mask = ndimage.gaussian_filter(raw.astype(np.float64), sigma, mode="constant") >= 0.5
+    pieces, _ = ndimage.label(mask)
+    mask = pieces == 1 + int(np.argmax(np.bincount(pieces.ravel())[1:]))
+    volume = Volume(mask=mask, spacing=full.spacing, origin=origin, direction=full.direction,
+                    source=f"{MMWHS_1002} label 205, smoothed (Gaussian {SURFACE_SIGMA_M / MM:g} mm, level 0.5)",
                     labels=(205,), label_map=np.where(mask, 205, 0).astype(np.int32))
     voxels = volume.index_to_physical(np.argwhere(mask))
     centre = voxels.mean(axis=0)
     axis = np.linalg.svd(voxels[::7] - centre, full_matrices=False)[2][0]
-    if (_label_centre(420) - centre) @ axis > 0:
+    if (label_centre(420) - centre) @ axis > 0:
         axis = -axis
     t = (voxels - centre) @ axis
-    lateral = centre - _label_centre(600)
+    lateral = centre - label_centre(600)
     lateral -= (lateral @ axis) * axis
     lateral /= np.linalg.norm(lateral)
     mid = centre + 0.5 * (t.min() + t.max()) * axis
     exit_point = _exit_point(volume, mid, lateral)
-    smooth = _SmoothSurface.around(volume, exit_point, HEART_FINE_HALF_M + 5 * MM)
+    smooth = _SmoothSurface.around(raw_volume, exit_point, 15 * MM)
     point = smooth.crossing(exit_point - 3 * MM * lateral, exit_point + 3 * MM * lateral)
     direction = smooth.inward_normal(point[None])[0]
 
@@ -245,13 +264,15 @@ def heart_wall() -> ContactCase | None:
     return ContactCase(
         name="heart wall", volume=volume, press_point=point, press_direction=direction, fem_mesh=mesh,
         fem_clamped=clamped, fem_contact_points=smooth.project(mesh.nodes), symmetry=1,
-        note=(f"graded CT grid, {HEART_FINE_M / MM:g} mm cells within {HEART_FINE_HALF_M / MM:g} mm "
-              f"of the press, {HEART_COARSE_M / MM:g} mm elsewhere, {len(mesh.hexes)} elements, "
+        note=("graded CT grid (" + ", ".join(f"{c / MM if c else 'CT'}" + (f" to {r / MM:g}" if np.isfinite(r) else "")
+                                            for r, c in HEART_LEVELS)
+              + f" mm from the press), {len(mesh.hexes)} elements, "
               f"{3 * len(mesh.nodes)} dofs; base slab {BASE_SLAB_M / MM:g} mm clamped"),
-        _held=lambda points: (points - centre) @ axis <= base)
+        hold=lambda points: (points - centre) @ axis <= base)
 
 
-def _label_centre(label: int) -> np.ndarray:
+def label_centre(label: int) -> np.ndarray:
+    """Mean position of (every 97th voxel of) MM-WHS 1002's ``label``, metres."""
     other = load_volume(MMWHS_1002, labels=[label])
     return other.index_to_physical(np.argwhere(other.mask)[::97]).mean(axis=0)
 
@@ -326,13 +347,22 @@ class _SmoothSurface:
         return points
 
 
-def _graded_boundaries(n: int, centre: float, fine: int, coarse: int, half: int) -> np.ndarray:
-    """Cell boundaries 0 ... n (voxel indices): cells of ``fine`` voxels within ``half`` of
-    ``centre``, of ``coarse`` beyond; an end cell under half its neighbour joins it."""
-    lo, hi = max(int(round(centre)) - half, 0), min(int(round(centre)) + half, n)
-    band = np.arange(lo, hi + 1, fine)
-    cuts = np.unique(np.concatenate([[0], np.arange(lo, 0, -coarse), band,
-                                     np.arange(band[-1], n, coarse), [n]]))
+def _graded_boundaries(n: int, centre: float, levels) -> np.ndarray:
+    """Cell boundaries 0 ... n (voxel indices) outward from ``centre``: ``levels`` is
+    ``((reach, cell), ...)`` in voxels, cells of ``cell`` while within ``reach``, the last beyond;
+    an end cell under half its neighbour joins it."""
+    middle = int(round(centre))
+
+    def outward(limit: int, sign: int) -> list[int]:
+        cuts, position = [], middle
+        while sign * (limit - position) > 0:
+            distance = abs(position - middle)
+            cell = next(c for r, c in levels if distance < r or r == levels[-1][0])
+            position = position + sign * cell
+            cuts.append(max(0, min(n, position)))
+        return cuts
+
+    cuts = np.array(sorted(set(outward(0, -1) + [middle] + outward(n, +1)) | {0, n}))
     if len(cuts) > 2 and 2 * (cuts[1] - cuts[0]) < cuts[2] - cuts[1]:
         cuts = np.delete(cuts, 1)
     if len(cuts) > 2 and 2 * (cuts[-1] - cuts[-2]) < cuts[-2] - cuts[-3]:
@@ -342,10 +372,11 @@ def _graded_boundaries(n: int, centre: float, fine: int, coarse: int, half: int)
 
 def _graded_heart_mesh(volume: Volume, point: np.ndarray) -> fem.VoxelMesh:
     centre = _to_index(volume, point)
-    fine = np.maximum(np.rint(HEART_FINE_M / volume.spacing), 1).astype(int)
-    coarse = np.maximum(np.rint(HEART_COARSE_M / volume.spacing), 1).astype(int)
-    half = np.rint(HEART_FINE_HALF_M / volume.spacing).astype(int)
-    cuts = [_graded_boundaries(n, c, f, g, h) for n, c, f, g, h in zip(volume.shape, centre, fine, coarse, half)]
+    cuts = []
+    for axis in range(3):
+        h = volume.spacing[axis]
+        levels = [(r / h, max(int(round(c / h)), 1)) for r, c in HEART_LEVELS]
+        cuts.append(_graded_boundaries(volume.shape[axis], centre[axis], levels))
     counts = volume.mask.astype(np.int32)
     for axis, c in enumerate(cuts):
         counts = np.add.reduceat(counts, c[:-1], axis=axis)
@@ -374,26 +405,29 @@ def _unfold(solution: fem_contact.ContactSolution, case: ContactCase) -> fem_con
 
 
 def _cache_key(case: ContactCase, radius: float, depth: float, nu: float, E: float) -> str:
-    digest = hashlib.sha256()
+    digest = hashlib.sha256(INTEGRATION.encode())
     for path in (Path(fem_contact.__file__), Path(fem.__file__)):
         digest.update(path.read_bytes())
     mesh = case.fem_mesh
-    for array in (mesh.nodes, mesh.hexes, case.fem_clamped, case.press_point, case.press_direction,
-                  np.array([radius, depth, nu, E])):
+    points = mesh.nodes if case.fem_contact_points is None else case.fem_contact_points
+    for array in (mesh.nodes, mesh.hexes, mesh.element_sizes(), case.fem_clamped, points, case.press_point,
+                  case.press_direction, np.array([radius, depth, nu, E])):
         digest.update(np.ascontiguousarray(array).tobytes())
     return f"{case.name.replace(' ', '_')}-{digest.hexdigest()[:24]}"
 
 
 @lru_cache(maxsize=64)
-def _fem_force(case: ContactCase, radius: float, depth: float, nu: float, E: float) -> fem_contact.ContactSolution:
+def fem_force(case: ContactCase, radius: float, depth: float, nu: float, E: float) -> fem_contact.ContactSolution:
+    """:meth:`ContactCase.fem_force` (cached here and on disk under ``CACHE``)."""
     path = CACHE / f"{_cache_key(case, radius, depth, nu, E)}.npz"
     if path.is_file():
         with np.load(path) as stored:
             fields = {f.name: stored[f.name] for f in dataclasses.fields(fem_contact.ContactSolution)}
         return fem_contact.ContactSolution(**{k: (v if v.ndim else v.item()) for k, v in fields.items()})
     solution = fem_contact.solve_contact(
-        case.fem_mesh, youngs_modulus=E, poisson_ratio=nu, clamped=case.fem_clamped,
-        centre=case.sphere_start(radius), radius=radius, axis_direction=case.press_direction, depth=depth)
+        case.fem_mesh, youngs_modulus=E, poisson_ratio=nu, clamped=case.fem_clamped, integration=INTEGRATION,
+        centre=case.sphere_start(radius), radius=radius, axis_direction=case.press_direction, depth=depth,
+        contact_points=case.fem_contact_points)
     solution = _unfold(solution, case)
     CACHE.mkdir(parents=True, exist_ok=True)
     partial = path.with_suffix(f".{os.getpid()}.tmp.npz")

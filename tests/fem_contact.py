@@ -8,6 +8,9 @@ friction and without adhesion. Contact is node-to-sphere on the body's *surface 
 corners on a boundary face): a contact node ``i`` at ``x_i`` keeps to the sphere along the
 sphere's normal there, ``n_i = (x_i - c) / |x_i - c|``, linearised: ``n_i . u_i = R - |x_i - c|``
 (small strain, like the rest of the reference), and slides freely in the two tangent directions.
+(``normal="axis"`` holds it along the press direction instead: Hertz's own idealisation, which
+reproduces Johnson's surface displacements; the tests check both against Hertz.) On a voxel
+staircase, ``contact_points`` places the nodes on the smooth surface they approximate.
 
 How. Each contact node's displacement is written in its own frame ``[n_i, t1_i, t2_i]`` (a
 per-node rotation of the 3x3 node block, so the AMG's node blocks survive); its normal component
@@ -16,7 +19,7 @@ is then a prescribed dof like any other and is eliminated by ``fem_reference.sol
 overlaps and is only ever *reduced*: after each solve, the nodes whose normal reaction would pull
 the body towards the sphere (tensile, ``n_i . (K u)_i < 0``) are released, all at once, and the
 problem is solved again, until no active node pulls. Monotone release cannot cycle; adding nodes
-back as well cycled at the rim for 50 iterations (docs, third round). Afterwards every free
+back as well cycled at the rim for 50 iterations (DESIGN.md, third round). Afterwards every free
 surface node's distance from the moved sphere is checked: ``max_penetration`` is how far the
 deepest one lies inside it (release can only be wrong by leaving a node free that should touch).
 
@@ -221,8 +224,8 @@ def _frames(normals: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def solve_contact(mesh: fem.VoxelMesh, *, youngs_modulus, poisson_ratio: float, clamped, centre,
                   radius: float, axis_direction, depth: float, surface=None, contact_points=None,
-                  normal: str = "sphere", rtol: float = 1e-8, maxiter: int = 2000,
-                  max_solves: int = 50) -> ContactSolution:
+                  normal: str = "sphere", integration: str = "full", rtol: float = 1e-8,
+                  maxiter: int = 2000, max_solves: int = 50) -> ContactSolution:
     """Press a rigid frictionless sphere ``depth`` into ``mesh`` along ``axis_direction``.
 
     Parameters
@@ -258,6 +261,8 @@ def solve_contact(mesh: fem.VoxelMesh, *, youngs_modulus, poisson_ratio: float, 
         (what a frictionless sphere pushes along; its pressure then has an outward part ``r / R``
         across the press); ``"axis"``, the press direction, with the gap measured along it
         (Hertz's small-slope idealisation: no traction across the press, Johnson's surface field).
+    integration : {"full", "selective"}
+        The elements' quadrature (``fem_reference.hex_stiffness``): "selective" for nu near 0.5.
     rtol, maxiter : float, int
         Conjugate-gradient tolerance and iteration limit of each solve.
     max_solves : int
@@ -309,7 +314,7 @@ def solve_contact(mesh: fem.VoxelMesh, *, youngs_modulus, poisson_ratio: float, 
         normals = np.broadcast_to(a, (n, 3))
         gap = np.sqrt(np.maximum(radius**2 - (distance**2 - ahead**2), 0.0)) - ahead
 
-    K = fem.assemble(mesh, youngs_modulus=E, poisson_ratio=poisson_ratio)
+    K = fem.assemble(mesh, youngs_modulus=E, poisson_ratio=poisson_ratio, integration=integration)
     modes = fem.rigid_modes(mesh.nodes)
     u = np.zeros(3 * n)
     solves = iterations = 0

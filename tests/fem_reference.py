@@ -273,7 +273,10 @@ def check_poisson_ratio(poisson_ratio) -> float:
     return nu
 
 
-def hex_stiffness(spacing, poisson_ratio: float, direction=None) -> np.ndarray:
+INTEGRATIONS = ("full", "selective")
+
+
+def hex_stiffness(spacing, poisson_ratio: float, direction=None, *, integration: str = "full") -> np.ndarray:
     """Stiffness matrix of one voxel element for ``E = 1 Pa``.
 
     Parameters
@@ -284,6 +287,12 @@ def hex_stiffness(spacing, poisson_ratio: float, direction=None) -> np.ndarray:
         In [0, 0.5).
     direction : (3, 3) array_like, optional
         Grid axes in the model frame (columns); default identity.
+    integration : {"full", "selective"}
+        ``"full"``: 2x2x2 Gauss points, exact on the box, which locks as ``nu -> 0.5`` (too stiff:
+        +9 % on Hertz at nu = 0.49 with 1 mm cells under a 2.8 mm contact, measured in
+        tests/test_fem_reference.py). ``"selective"``: the shear (``mu``) part so, the
+        volumetric (``lambda``) part at the centre only (selective reduced integration, Hughes
+        1980), which removes that locking and keeps no zero-energy mode (the shear part has none).
 
     Returns
     -------
@@ -293,12 +302,19 @@ def hex_stiffness(spacing, poisson_ratio: float, direction=None) -> np.ndarray:
     """
     spacing = _as_spacing(spacing)
     nu = check_poisson_ratio(poisson_ratio)
+    if integration not in INTEGRATIONS:
+        raise ValueError(f"integration must be one of {INTEGRATIONS}, got {integration!r}")
     box = MeshHex(_REF.p * spacing[:, None], _REF.t)
     basis = Basis(box, ElementVector(ElementHex1()))
-    K = asm(linear_elasticity(*lame_parameters(1.0, nu)), basis).toarray()
+    lam, mu = lame_parameters(1.0, nu)
     # scikit-fem's dof of (node t[a], component c) -> ours, 3 a + c
     order = basis.nodal_dofs[:, _REF.t[:, 0]].T.ravel()
-    K = K[np.ix_(order, order)]
+    if integration == "full":
+        K = asm(linear_elasticity(lam, mu), basis).toarray()[np.ix_(order, order)]
+    else:
+        K = mu * asm(linear_elasticity(0.0, 1.0), basis).toarray()[np.ix_(order, order)]
+        divergence = ((2 * CORNERS - 1) / (4 * spacing)).ravel()  # d N_a / d x_c at the centre
+        K = K + lam * np.prod(spacing) * np.outer(divergence, divergence)
     R = np.eye(3) if direction is None else np.asarray(direction, dtype=np.float64)
     Q = np.kron(np.eye(8), R)  # grid-axis components -> model-frame components
     K = Q @ K @ Q.T
@@ -316,7 +332,7 @@ def _box_features(sizes: np.ndarray) -> np.ndarray:
     return np.stack([hy * hz / hx, hx * hz / hy, hx * hy / hz, hx, hy, hz], axis=-1)
 
 
-def box_stiffnesses(sizes, poisson_ratio: float, direction=None) -> np.ndarray:
+def box_stiffnesses(sizes, poisson_ratio: float, direction=None, *, integration: str = "full") -> np.ndarray:
     """Element matrices of many boxes at once, for ``E = 1 Pa`` (graded grids).
 
     Six :func:`hex_stiffness` samples determine the matrix of every box: it is linear in the
@@ -330,13 +346,16 @@ def box_stiffnesses(sizes, poisson_ratio: float, direction=None) -> np.ndarray:
         In [0, 0.5).
     direction : (3, 3) array_like, optional
         Grid axes in the model frame (columns); default identity.
+    integration : {"full", "selective"}
+        As :func:`hex_stiffness`.
 
     Returns
     -------
     (k, 24, 24) float64 ndarray
         As :func:`hex_stiffness`, one per box.
     """
-    samples = np.stack([hex_stiffness(box, poisson_ratio, direction) for box in _SAMPLE_BOXES])
+    samples = np.stack([hex_stiffness(box, poisson_ratio, direction, integration=integration)
+                        for box in _SAMPLE_BOXES])
     basis = np.linalg.solve(_box_features(_SAMPLE_BOXES), samples.reshape(6, -1))
     return (_box_features(sizes) @ basis).reshape(-1, 24, 24)
 
@@ -356,7 +375,7 @@ def element_moduli(mesh: VoxelMesh, youngs_modulus) -> np.ndarray:
     return E
 
 
-def assemble(mesh: VoxelMesh, *, youngs_modulus, poisson_ratio: float) -> sp.csr_matrix:
+def assemble(mesh: VoxelMesh, *, youngs_modulus, poisson_ratio: float, integration: str = "full") -> sp.csr_matrix:
     """Global stiffness matrix.
 
     Parameters
@@ -366,6 +385,8 @@ def assemble(mesh: VoxelMesh, *, youngs_modulus, poisson_ratio: float) -> sp.csr
         Pascals, per element (only the foreground values of a mask-shaped array are used).
     poisson_ratio : float
         In [0, 0.5).
+    integration : {"full", "selective"}
+        As :func:`hex_stiffness`.
 
     Returns
     -------
@@ -374,10 +395,11 @@ def assemble(mesh: VoxelMesh, *, youngs_modulus, poisson_ratio: float) -> sp.csr
     """
     E = element_moduli(mesh, youngs_modulus)
     if mesh.sizes is None:
-        ke = hex_stiffness(mesh.spacing, poisson_ratio, mesh.direction).reshape(1, -1)
+        ke = hex_stiffness(mesh.spacing, poisson_ratio, mesh.direction, integration=integration).reshape(1, -1)
     else:
         sizes, which = np.unique(mesh.sizes, axis=0, return_inverse=True)
-        ke = box_stiffnesses(sizes, poisson_ratio, mesh.direction).reshape(len(sizes), -1)[which.ravel()]
+        ke = box_stiffnesses(sizes, poisson_ratio, mesh.direction,
+                             integration=integration).reshape(len(sizes), -1)[which.ravel()]
     n = len(mesh.nodes)
     index = np.int32 if 3 * n < 2**31 else np.int64
     dofs = (3 * mesh.hexes[:, :, None] + np.arange(3)).reshape(-1, 24).astype(index)
@@ -480,7 +502,7 @@ def solve_constrained(K: sp.spmatrix, fixed: np.ndarray, u0: np.ndarray, near_nu
 
 
 def solve(mesh: VoxelMesh, *, youngs_modulus, poisson_ratio: float, clamped, prescribed,
-          displacement, rtol: float = 1e-10, maxiter: int = 2000) -> FemSolution:
+          displacement, rtol: float = 1e-10, maxiter: int = 2000, integration: str = "full") -> FemSolution:
     """Static displacement of ``mesh`` with clamped nodes and a rigidly moved node patch.
 
     Parameters
@@ -500,6 +522,8 @@ def solve(mesh: VoxelMesh, *, youngs_modulus, poisson_ratio: float, clamped, pre
         Conjugate-gradient tolerance on the residual 2-norm relative to the right-hand side.
     maxiter : int
         Conjugate-gradient iteration limit (RuntimeError beyond it).
+    integration : {"full", "selective"}
+        As :func:`hex_stiffness`.
 
     Returns
     -------
@@ -524,7 +548,7 @@ def solve(mesh: VoxelMesh, *, youngs_modulus, poisson_ratio: float, clamped, pre
     fixed = clamped | prescribed
     check_no_rigid_motion(mesh, fixed)
 
-    K = assemble(mesh, youngs_modulus=E, poisson_ratio=poisson_ratio)
+    K = assemble(mesh, youngs_modulus=E, poisson_ratio=poisson_ratio, integration=integration)
     u0 = np.where(prescribed, d, 0.0).ravel()
     u, iterations = solve_constrained(K, fixed.ravel(), u0, rigid_modes(mesh.nodes), rtol=rtol, maxiter=maxiter)
     force = (K @ u).reshape(n, 3)

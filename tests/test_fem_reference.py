@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.sparse.linalg as sla
 
+import contact_cases
 import fem_contact as fc
 import fem_reference as fem
 
@@ -482,3 +485,183 @@ def test_bad_contact_input():
         fc.touching_centre(mesh.nodes, point, [0, 0, 0], MM)
     with pytest.raises(ValueError, match="nothing to touch"):
         fc.touching_centre(mesh.nodes, point + [1.0, 0, 0], [0, 0, -1], MM)
+
+
+# --- 9. Hertz: a sphere on a (nearly) half-space --------------------------------------------------
+#
+# How big the block must be (axis normal, nu = 0.45, R = 8 mm, 1 mm deep, a = 2.8 mm; a cube of
+# side L, bottom bonded, sides free; 1 mm cells under the sphere growing x1.3 outward):
+# F / Hertz = 1.137 / 1.055 / 1.021 / 1.007 at L = 21 / 46 / 101 / 221 mm, about 1 + 2.3 mm / L:
+# the 40 x 40 x 20 mm block of the palpation cases is 1.06 x Hertz at R = 5 mm, 1 mm deep.
+# The mesh: 0.5 mm cells under the sphere change it by 0.2 % at nu = 0.45.
+
+def _graded_edges(fine: float, extent: float, total: float, growth: float) -> np.ndarray:
+    """0 ... >= ``total``: cells of ``fine`` up to ``extent``, then each ``growth`` times the last."""
+    edges = list(np.arange(0.0, extent + fine / 2, fine))
+    width = fine
+    while edges[-1] < total:
+        width *= growth
+        edges.append(edges[-1] + width)
+    return np.array(edges)
+
+
+def _half_space(fine=1 * MM, growth=1.3, size=100 * MM):
+    """A quarter of a cube of side ``2 size`` (rollers on the planes x = 0 and y = 0, bottom clamped),
+    its top face at z = 0 pressed at the origin; cells of ``fine`` within 4.5 mm of the press."""
+    lateral = _graded_edges(fine, 4.5 * MM, size, growth)
+    vertical = _graded_edges(fine, 4.5 * MM, size, growth)
+    mesh = fem.graded_mesh([lateral, lateral, vertical[-1] - vertical[::-1]], origin=[0, 0, -vertical[-1]])
+    clamped = np.zeros((len(mesh.nodes), 3), dtype=bool)
+    clamped[mesh.corners[:, 2] == 0] = True
+    clamped[mesh.corners[:, 0] == 0, 0] = True
+    clamped[mesh.corners[:, 1] == 0, 1] = True
+    return mesh, clamped
+
+
+def _hertz(E, nu, radius, depth):
+    return 4 / 3 * E / (1 - nu**2) * np.sqrt(radius) * depth**1.5
+
+
+def _press_half_space(mesh, clamped, *, nu, radius=8 * MM, depth=1 * MM, E=18e3, **options):
+    sol = fc.solve_contact(mesh, youngs_modulus=E, poisson_ratio=nu, clamped=clamped, centre=[0, 0, radius],
+                           radius=radius, axis_direction=[0, 0, -1], depth=depth, **options)
+    return sol, 4 * sol.force / _hertz(E, nu, radius, depth)   # the whole body: four quarters
+
+
+def test_hertz_and_johnson_with_the_axis_normal():
+    """Hertz's own idealisation (held along the press, frictionless across it): the force, the
+    contact radius, and the surface's radial displacement (Johnson, Contact Mechanics, eq. 3.41),
+    which a bonded or sticking contact would not have (zero under the sphere)."""
+    E, nu, radius, depth = 18e3, 0.3, 8 * MM, 1 * MM
+    mesh, clamped = _half_space()
+    sol, ratio = _press_half_space(mesh, clamped, nu=nu, normal="axis")
+    a = np.sqrt(radius * depth)
+    print(f"nu {nu}, axis normal: F / Hertz {ratio:.4f}, contact radius / sqrt(R d) "
+          f"{sol.contact_radius / a:.3f}, {sol.dofs} dofs, {sol.seconds:.1f} s")
+    assert ratio == pytest.approx(1.0, abs=0.04)
+    assert abs(sol.contact_radius - a) <= 1 * MM and abs(2 * sol.area_radius - a) <= 1 * MM
+    # radial displacement along the top face's x axis; p0 the peak pressure of the FE's force
+    line = (mesh.corners[:, 2] == mesh.corners[:, 2].max()) & (mesh.corners[:, 1] == 0)
+    r = mesh.nodes[line, 0]
+    keep = (r >= 1 * MM) & (r <= 16 * MM)
+    r, u_r = r[keep], sol.displacement[line, 0][keep]
+    p0 = 3 * (4 * sol.force) / (2 * np.pi * a**2)
+    inside = np.clip(1 - r**2 / a**2, 0, None) ** 1.5
+    johnson = -(1 - 2 * nu) * (1 + nu) / (3 * E) * a**2 / r * p0 * (1 - inside)
+    assert np.all(u_r < 0)                                   # inward, towards the axis
+    np.testing.assert_allclose(u_r[r > a], johnson[r > a], rtol=0.15)
+    np.testing.assert_allclose(u_r[r <= a], johnson[r <= a], rtol=0.20)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("nu", [0.45, 0.49])
+def test_hertz_at_tissue_poisson_ratios(nu):
+    """Both normals, both quadratures: selective integration is within 3 % of Hertz (its 2 %
+    block-size excess included) where full integration locks at nu = 0.49 (+11.7 % measured)."""
+    mesh, clamped = _half_space()
+    ratios = {}
+    for normal, integration in [("axis", "full"), ("axis", "selective"), ("sphere", "selective")]:
+        sol, ratios[normal, integration] = _press_half_space(mesh, clamped, nu=nu, normal=normal,
+                                                             integration=integration)
+        print(f"nu {nu}, {normal} normal, {integration}: F / Hertz {ratios[normal, integration]:.4f}, "
+              f"contact radius {sol.contact_radius / MM:.2f} mm, {sol.active_count} nodes, "
+              f"{sol.dofs} dofs, {sol.seconds:.1f} s")
+        assert abs(sol.contact_radius - np.sqrt(8 * MM * 1 * MM)) <= 1 * MM
+        assert sol.max_penetration <= 1e-3 * MM
+    assert ratios["axis", "selective"] == pytest.approx(1.0, abs=0.03)
+    # the sphere's own normal: its pressure pushes outward across the press too (r / R), and the
+    # body resists less than the idealisation; by a/R = 0.35 it is a few per cent off Hertz
+    assert ratios["sphere", "selective"] == pytest.approx(1.0, abs=0.06)
+    assert ratios["sphere", "selective"] < ratios["axis", "selective"]
+    if nu == 0.49:
+        assert ratios["axis", "full"] > ratios["axis", "selective"] + 0.08   # volumetric locking
+    else:
+        assert ratios["axis", "full"] == pytest.approx(ratios["axis", "selective"], abs=0.05)
+
+
+# --- 10. the palpation cases (tests/contact_cases.py) ---------------------------------------------
+
+def _heart():
+    heart = contact_cases.heart_wall()
+    if heart is None:
+        pytest.skip(f"real volume {contact_cases.MMWHS_1002} not found (set PALPATE_DATA)")
+    return heart
+
+
+def test_block_case_geometry_and_hold():
+    case = contact_cases.block()
+    volume = case.volume
+    assert volume.mask.shape == (40, 40, 20) and volume.mask.all()
+    centres = volume.index_to_physical(np.argwhere(volume.mask))
+    np.testing.assert_allclose(centres.min(axis=0), 0.5 * MM)
+    held = case.held_voxels(centres)
+    np.testing.assert_array_equal(held, np.argwhere(volume.mask)[:, 2] == 0)   # the bottom layer
+    np.testing.assert_allclose(case.press_point, [20 * MM, 20 * MM, 20 * MM])
+    np.testing.assert_array_equal(case.press_direction, [0, 0, -1])
+    np.testing.assert_allclose(case.sphere_start(5 * MM), [20 * MM, 20 * MM, 25 * MM], rtol=0, atol=1e-15)
+    # the FE quarter covers x, y in [20, 40] mm, z in [0, 20] mm; bottom clamped, rollers on the cuts
+    mesh = case.fem_mesh
+    np.testing.assert_allclose(mesh.nodes.min(axis=0), [20 * MM, 20 * MM, 0], atol=1e-15)
+    np.testing.assert_allclose(mesh.nodes.max(axis=0), [40 * MM, 40 * MM, 20 * MM], atol=1e-15)
+    assert np.isclose(mesh.element_sizes().prod(axis=1).sum(), (20 * MM) ** 2 * 20 * MM, rtol=1e-12)
+    bottom = mesh.corners[:, 2] == 0
+    assert case.fem_clamped[bottom].all() and not case.fem_clamped[~bottom, 2].any()
+    np.testing.assert_array_equal(case.fem_clamped[~bottom, 0], mesh.corners[~bottom, 0] == 0)
+    with pytest.raises(ValueError, match="voxel_positions"):
+        case.held_voxels(np.zeros(3))
+
+
+def test_heart_case_press_on_the_free_wall_and_hold():
+    heart = _heart()
+    volume, point, direction = heart.volume, heart.press_point, heart.press_direction
+    assert np.linalg.norm(direction) == pytest.approx(1.0)
+    centres = volume.index_to_physical(np.argwhere(volume.mask))
+    # the press point is on the surface: voxels just inside it along the press, none just outside
+    inside = np.rint(((point + 0.5 * MM * direction - volume.origin) @ volume.direction) / volume.spacing)
+    outside = np.rint(((point - 0.5 * MM * direction - volume.origin) @ volume.direction) / volume.spacing)
+    assert volume.mask[tuple(inside.astype(int))] and not volume.mask[tuple(outside.astype(int))]
+    # ... mid-way along the long axis (the axis from the held base towards the apex), facing away
+    # from the right ventricle (the free wall), pressed inward: towards the long axis
+    held = heart.held_voxels(centres)
+    assert 0.01 < held.mean() < 0.2
+    base, rest = centres[held].mean(axis=0), centres[~held].mean(axis=0)
+    axis = (rest - base) / np.linalg.norm(rest - base)
+    rv_side = contact_cases.label_centre(600) - centres.mean(axis=0)
+    assert (point - centres.mean(axis=0)) @ rv_side < 0
+    assert abs(direction @ axis) < 0.5
+    assert (centres.mean(axis=0) - point) @ direction > 10 * MM
+    # the FE body: one piece, its base clamped, its contact points on the smooth surface near the press
+    mesh = heart.fem_mesh
+    assert heart.fem_clamped.all(axis=1).sum() > 100
+    moved = np.linalg.norm(heart.fem_contact_points - mesh.nodes, axis=1)
+    near = fc.surface_nodes(mesh) & (np.linalg.norm(mesh.nodes - point, axis=1) < 5 * MM)
+    assert moved[near].max() < 2 * MM
+    start = heart.sphere_start(5 * MM)
+    distances = np.linalg.norm(heart.fem_contact_points[fc.surface_nodes(mesh)] - start, axis=1)
+    assert distances.min() == pytest.approx(5 * MM, rel=1e-9)
+
+
+def test_fem_force_is_cached_on_disk(tmp_path, monkeypatch):
+    monkeypatch.setattr(contact_cases, "CACHE", tmp_path)
+    mesh, clamped, point = _pressed_block((8, 8, 4), quarter=True)
+    volume = contact_cases.Volume(mask=np.ones((8, 8, 4), dtype=bool), spacing=np.full(3, MM),
+                                  origin=np.full(3, 0.5 * MM), direction=np.eye(3))
+    case = contact_cases.ContactCase(
+        name="small block", volume=volume, press_point=point, press_direction=np.array([0.0, 0, -1]),
+        fem_mesh=mesh, fem_clamped=clamped, fem_contact_points=None, symmetry=4, note="test",
+        hold=lambda p: p[:, 2] < MM)
+    first = case.fem_force(3 * MM, 0.5 * MM, 0.45)
+    assert len(list(tmp_path.glob("*.npz"))) == 1
+    contact_cases.fem_force.cache_clear()
+    second = case.fem_force(3 * MM, 0.5 * MM, 0.45)
+    assert second is not first
+    for field in dataclasses.fields(fc.ContactSolution):
+        np.testing.assert_array_equal(getattr(second, field.name), getattr(first, field.name))
+    # the whole block's totals from the quarter: four times its force, the rim nodes counted once
+    direct = fc.solve_contact(mesh, youngs_modulus=contact_cases.YOUNGS_MODULUS, poisson_ratio=0.45,
+                              clamped=clamped, centre=point + [0, 0, 3 * MM], radius=3 * MM,
+                              axis_direction=[0, 0, -1], depth=0.5 * MM, integration=contact_cases.INTEGRATION)
+    assert first.force == pytest.approx(4 * direct.force, rel=1e-12)
+    assert first.contact_area == pytest.approx(4 * direct.contact_area, rel=1e-12)
+    assert case.fem_force(3 * MM, 0.5 * MM, 0.49).force != first.force    # another key
+    assert len(list(tmp_path.glob("*.npz"))) == 2
