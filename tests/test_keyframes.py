@@ -35,10 +35,11 @@ rclpy = pytest.importorskip("rclpy")
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 from std_msgs.msg import String, UInt8MultiArray  # noqa: E402
-from visualization_msgs.msg import InteractiveMarkerFeedback  # noqa: E402
+from visualization_msgs.msg import InteractiveMarkerFeedback, MarkerArray  # noqa: E402
 
 from dual_model_sim.sim_node import SimNode  # noqa: E402
-from msgs_py import names, qos  # noqa: E402
+from msgs_py import names, probes, qos  # noqa: E402
+from msgs_py.values import PROBE_ADD, PROBE_DELETE, ProbeCommand  # noqa: E402
 from palpate import recording  # noqa: E402
 from palpate.record import CONTRACT_TOPICS, Recorder  # noqa: E402
 from palpate.replay import APPLIED_TOPIC, KEYFRAME_TOPIC, info, replay, replay_recording  # noqa: E402
@@ -191,12 +192,14 @@ def test_the_keyframe_clock_keeps_its_period_and_follows_each_new_model():
 
 
 def _late_run(ros: Ros, path: Path) -> dict:
-    """Sim first, a drag under way, then the recorder; a pin, a new model version, a pull on it."""
+    """Sim first, a drag under way, then the recorder; a probe pressing, a pin, a new model
+    version (the probe and the pin carried over), a pull on it, the probe lifted."""
     sim = ros.add(SimNode(context=ros.context, parameter_overrides=[
         Parameter("rate_hz", value=60.0), Parameter("state_dir", value=""),
         Parameter("keyframe_period_s", value=PERIOD_S)]))
     model_pub = ros.node.create_publisher(UInt8MultiArray, names.DUAL_MODEL, qos.MODEL)
     touch_pub = ros.node.create_publisher(InteractiveMarkerFeedback, names.TOUCH, qos.TOUCH)
+    probe_pub = ros.node.create_publisher(MarkerArray, names.PROBES, qos.PROBES)
     first, second = small_model(0, particles=200), small_model(1, particles=200)
     ros.spin_until(lambda: sim.count_subscribers(names.DUAL_MODEL) > 0, what="the sim to subscribe")
     model_pub.publish(codecs.model_to_msg(first))
@@ -213,8 +216,18 @@ def _late_run(ros: Ros, path: Path) -> dict:
     recorder = ros.add(Recorder(path, context=ros.context))  # late: the sim is 40+ steps in, mid-drag
     ros.spin_until(lambda: recorder.writer.counts[KEYFRAME_TOPIC] >= 2 and recorder.writer.counts[APPLIED_TOPIC],
                    what="the late recorder's first keyframes")
+    side = first.vertices[np.argmax(first.vertices[:, 0])]  # a sphere pressing 1 mm into the bump side
+
+    def probe(kind, depth=0.0):
+        command = ProbeCommand(kind, "press", 0, centre=side + [2e-3 - depth, 0.0, 0.0], radius=2e-3)
+        probe_pub.publish(MarkerArray(markers=[probes.probe_to_marker(command)]))
+        ros.spin_for(0.05)
+
+    ros.spin_until(lambda: probe_pub.get_subscription_count() > 0, what="the sim's /probes subscription")
+    probe(PROBE_ADD, 0.5e-3)
     for i in range(9, 14):
         touch("move", "pull", top + [0.0, 0.3e-3 * i, 0.5e-3 * i])
+    probe(PROBE_ADD, 1e-3)
     touch("pin", "pull")
     touch("end", "pull")
     ros.spin_for(0.4)
@@ -225,6 +238,7 @@ def _late_run(ros: Ros, path: Path) -> dict:
     for i in range(1, 7):
         touch("move", "b", side - [0.5e-3 * i, 0.0, 0.0])
     touch("end", "b")
+    probe(PROBE_DELETE)
     ros.spin_for(0.7)
     published = sim.stats()["keyframes_published"]
     sim.set_parameters([Parameter("keyframe_period_s", value=0.0)])  # at run time: no more keyframes
@@ -305,6 +319,8 @@ def test_the_sim_publishes_keyframes_at_its_period_and_after_each_new_model(late
 def test_a_recorder_that_starts_late_replays_from_its_first_keyframe(late, tmp_path):
     path = late["path"]
     records = _applied(path)
+    calls = {call[0] for record in records for call in record["calls"]}
+    assert {"probe_begin", "probe_move", "probe_end", "pin", "model"} <= calls
     assert records[0]["step"] > 10 and not any(c[0] == "model" for c in records[0]["calls"])  # it joined late
     versions = set()
     result = replay_recording(path, on_frame=lambda step, model, x, q: versions.add(model.version))
@@ -398,6 +414,10 @@ def test_seeking_starts_at_the_last_keyframe_before_the_point(late, tmp_path):
                              on_frame=lambda step, model, x, q: seen.append((step, model.version)))
     assert seen[0] == (after.step, late["second"].version)  # the keyframe's own frame first
     _exact(on_v2)
+    with index_recording(path) as again:  # keyframes taken while the probe pressed carry it
+        pressed = [p for p in again.starts() if p.keyframe and again.keyframe(p).snapshot.probes]
+    assert pressed
+    _exact(replay_recording(path, from_step=pressed[len(pressed) // 2].step))
     _refused_without_keyframes(path, tmp_path, from_s=at)
 
 
@@ -435,6 +455,27 @@ def test_publish_from_a_keyframe_sends_its_model_and_its_touches_and_pins(late, 
     assert [(e.kind, e.touch_id) for e in events] == [("begin", "pull"), ("move", "pull"), ("pin", "pull"),
                                                      ("end", "pull")]  # the pin, carried over to version 2
     assert all(e.model_version == late["second"].version for e in events)
+
+
+def test_publish_from_a_keyframe_with_a_probe_sends_the_probe_at_its_pose(late, ros):
+    from palpate.replay_live import publish_recording
+
+    with index_recording(late["path"]) as index:
+        pressed = [p for p in index.starts() if p.keyframe and p.model_version == late["second"].version
+                   and index.keyframe(p).snapshot.probes]
+    plan = plan_replay(late["path"], from_step=pressed[-1].step)
+    (state,) = plan.keyframe.snapshot.probes
+    markers = subscribe(ros, MarkerArray, names.PROBES, qos.PROBES)
+    done = threading.Event()
+    thread = threading.Thread(target=lambda: (publish_recording(late["path"], plan=plan, context=ros.context),
+                                              done.set()), daemon=True)
+    thread.start()
+    ros.spin_until(lambda: done.is_set() and len(markers), timeout_s=20, what="the probe")
+    thread.join(timeout=5)
+    first = probes.probes_from_msg(markers.messages[0])
+    assert [(c.kind, c.probe_id) for c in first] == [(PROBE_ADD, state.probe_id)]
+    assert np.allclose(first[0].centre, state.centre) and first[0].radius == pytest.approx(state.radius)
+    assert probes.probes_from_msg(markers.last)[0].kind == PROBE_DELETE  # then the recorded lift
 
 
 def test_publish_without_a_start_sends_every_recorded_input(late, ros):

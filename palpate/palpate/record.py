@@ -40,6 +40,7 @@ CONTRACT_TOPICS: dict[str, tuple[str, QoSProfile]] = {
                            QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=30,
                                       reliability=ReliabilityPolicy.RELIABLE)),
     names.TOUCH: ("visualization_msgs/msg/InteractiveMarkerFeedback", qos.TOUCH),
+    names.PROBES: ("visualization_msgs/msg/MarkerArray", qos.PROBES),
     names.CUT: ("nav_msgs/msg/Path", qos.CUT),
     names.DIAGNOSTICS: ("diagnostic_msgs/msg/DiagnosticArray", qos.DIAGNOSTICS),
 }

@@ -69,29 +69,44 @@ class ReplayResult:
         return self.frames_compared > 0 and self.max_deviation_m <= TOLERANCE_M
 
 
+def _vector(value: Any) -> np.ndarray:
+    return np.asarray(value, dtype=np.float64)
+
+
+#: Each applied call but ``model``: what it does to the simulation.
+_CALLS: dict[str, Callable[[Simulation, list[Any]], Any]] = {
+    "params": lambda sim, call: sim.set_params(params_from_json(call[1])),
+    "reset": lambda sim, call: sim.reset(),
+    "clear_pins": lambda sim, call: sim.clear_pins(),
+    "begin": lambda sim, call: sim.touch_begin(call[1], _vector(call[2])),
+    "move": lambda sim, call: sim.touch_move(call[1], _vector(call[2])),
+    "end": lambda sim, call: sim.touch_end(call[1]),
+    "pin": lambda sim, call: sim.pin(call[1]),
+    "unpin": lambda sim, call: sim.unpin(call[1]),
+    "probe_begin": lambda sim, call: sim.probe_begin(call[1], _vector(call[2]), float(call[3]), axis=_vector(call[4]),
+                                                     length=float(call[5]), friction=float(call[6])),
+    "probe_move": lambda sim, call: sim.probe_move(call[1], _vector(call[2]), _vector(call[3])),
+    "probe_end": lambda sim, call: sim.probe_end(call[1]),
+}
+
+
+#: Calls the session makes unguarded (a failure there fails the step): never refused.
+_UNGUARDED = {"params", "reset", "clear_pins"}
+
+
 def _apply(sim: Simulation, call: list[Any]) -> None:
-    kind = call[0]
+    action = _CALLS.get(call[0])
+    if action is None:
+        raise ValueError(f"recording: unknown applied call {call[0]!r}")
     try:
-        if kind == "params":
-            sim.set_params(params_from_json(call[1]))
-        elif kind == "reset":
-            sim.reset()
-        elif kind == "clear_pins":
-            sim.clear_pins()
-        elif kind == "begin":
-            sim.touch_begin(call[1], np.asarray(call[2], dtype=np.float64))
-        elif kind == "move":
-            sim.touch_move(call[1], np.asarray(call[2], dtype=np.float64))
-        elif kind == "end":
-            sim.touch_end(call[1])
-        elif kind == "pin":
-            sim.pin(call[1])
-        elif kind == "unpin":
-            sim.unpin(call[1])
-        else:
-            raise ValueError(f"recording: unknown applied call {kind!r}")
-    except KeyError:
-        pass  # the sim refused this call when it was recorded too (same state, same answer)
+        action(sim, call)
+    except (IndexError, TypeError):
+        raise ValueError(f"recording: a malformed applied call {str(call)[:120]}") from None
+    except (KeyError, ValueError):
+        # A touch or probe the sim refused when it was recorded too (the same state gives the
+        # same answer): the session logs each call before making it and reports the refusal.
+        if call[0] in _UNGUARDED:
+            raise
 
 
 class _Comparer:
