@@ -9,8 +9,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from browser_helpers import PageBridge, chromium, missing_reason, open_page, snapshot, wait_for, wait_frames
-from page_models import OUTER_R, POOL, VESSEL, WALL, nested_ball
+from browser_helpers import missing_reason, open_page, snapshot, wait_for, wait_frames
+from page_fixtures import ball, bridge, browser  # noqa: F401 - fixtures
+from page_models import OUTER_R, POOL, VESSEL, WALL
 from touch_bridge.server import WEB_ROOT
 
 pytestmark = [
@@ -21,23 +22,6 @@ pytestmark = [
 ]
 
 POOL_RGB = np.array([60, 60, 220]) * 0.82
-
-
-@pytest.fixture(scope="module")
-def ball():
-    return nested_ball()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with chromium() as launched:
-        yield launched
-
-
-@pytest.fixture
-def bridge(ball):
-    with PageBridge(ball, sim=True) as running:
-        yield running
 
 
 @pytest.fixture

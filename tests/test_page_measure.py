@@ -7,8 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from browser_helpers import PageBridge, chromium, missing_reason, open_page, wait_for
-from page_models import OUTER_R, nested_ball
+from browser_helpers import missing_reason, open_page, wait_for
+from page_fixtures import ball, bridge, browser  # noqa: F401 - fixtures
+from page_models import OUTER_R
 from touch_bridge.server import WEB_ROOT
 from touch_bridge.skin import top_k_weights
 
@@ -18,23 +19,6 @@ pytestmark = [
     pytest.mark.skipif(not (WEB_ROOT / "node_modules/three/build/three.module.js").is_file(),
                        reason="three.js not installed (make setup runs npm ci)"),
 ]
-
-
-@pytest.fixture(scope="module")
-def ball():
-    return nested_ball()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with chromium() as launched:
-        yield launched
-
-
-@pytest.fixture
-def bridge(ball):
-    with PageBridge(ball) as running:
-        yield running
 
 
 @pytest.fixture

@@ -9,7 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from browser_helpers import PageBridge, chromium, missing_reason, open_page, snapshot, wait_for, wait_frames
+from browser_helpers import PageBridge, missing_reason, open_page, snapshot, wait_for, wait_frames
+from page_fixtures import browser  # noqa: F401 - fixture
 from conftest import DATA
 from touch_bridge.server import WEB_ROOT
 
@@ -39,12 +40,6 @@ def copy():
     from dual_model_builder.image import downsample, load_image
 
     return downsample(load_image(IMAGE))
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with chromium() as launched:
-        yield launched
 
 
 @pytest.fixture

@@ -11,8 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from browser_helpers import PageBridge, chromium, missing_reason, snapshot, wait_for, wait_frames, wait_model
-from page_models import OUTER_R, nested_ball
+from browser_helpers import missing_reason, snapshot, wait_for, wait_frames, wait_model
+from page_fixtures import ball, bridge, browser  # noqa: F401 - fixtures
+from page_models import OUTER_R
 from touch_bridge.server import WEB_ROOT
 
 IWER = WEB_ROOT / "node_modules/iwer/build/iwer.module.js"
@@ -34,23 +35,6 @@ INSTALL = """async () => {
 }"""
 #: In front of the heart (which sits at (0, 1.35, -0.55) in local-floor space), pointing at it (-Z).
 ON_THE_HEART = (0.0, 1.35, -0.30)
-
-
-@pytest.fixture(scope="module")
-def ball():
-    return nested_ball()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with chromium() as launched:
-        yield launched
-
-
-@pytest.fixture
-def bridge(ball):
-    with PageBridge(ball, sim=True) as running:
-        yield running
 
 
 @pytest.fixture
@@ -97,6 +81,16 @@ def kinds(events) -> list[str]:
     return [event.kind for event in events]
 
 
+def start_pull(page, bridge) -> int:
+    """In VR, the right controller on the heart, its trigger pulled: the index of the touch's first event."""
+    enter_vr(page)
+    controller(page, ON_THE_HEART)
+    start = len(bridge.events)
+    button(page, "trigger", 1)
+    wait_for(lambda: "begin" in kinds(bridge.events[start:]), what="the controller's touch")
+    return start
+
+
 def test_without_webxr_there_is_no_vr_button(page):
     assert page.evaluate("() => window.__palpate.xr.state().supported") is False
     assert not page.is_visible("#enter-vr")
@@ -108,11 +102,7 @@ def test_a_controller_pulls_the_heart_and_the_sim_deforms_it(page, bridge, ball)
     for n, point in enumerate(back[:: max(1, len(back) // 6)]):
         bridge.sim.touch_begin(f"hold{n}", point)
         bridge.sim.pin(f"hold{n}")
-    enter_vr(page)
-    controller(page, ON_THE_HEART)
-    start = len(bridge.events)
-    button(page, "trigger", 1)
-    wait_for(lambda: "begin" in kinds(bridge.events[start:]), what="the controller's touch")
+    start = start_pull(page, bridge)
     grabbed = bridge.events[start].point
     assert grabbed[1] == pytest.approx(-OUTER_R, abs=1.5e-3)  # the front of the wall, on the controller's ray
     scale = page.evaluate("() => window.__palpate.xr.state().scale")  # model metres per headset metre
@@ -141,11 +131,7 @@ def test_a_controller_pulls_the_heart_and_the_sim_deforms_it(page, bridge, ball)
 
 
 def test_the_grip_pins_and_the_thumbstick_turns_and_scales(page, bridge):
-    enter_vr(page)
-    controller(page, ON_THE_HEART)
-    start = len(bridge.events)
-    button(page, "trigger", 1)
-    wait_for(lambda: "begin" in kinds(bridge.events[start:]), what="the touch")
+    start = start_pull(page, bridge)
     button(page, "squeeze", 1)
     wait_frames(page, 2)
     button(page, "trigger", 0)
@@ -160,11 +146,7 @@ def test_the_grip_pins_and_the_thumbstick_turns_and_scales(page, bridge):
 
 
 def test_the_headset_taken_off_mid_pull_cancels_the_touch_and_the_page_goes_on(page, bridge):
-    enter_vr(page)
-    controller(page, ON_THE_HEART)
-    start = len(bridge.events)
-    button(page, "trigger", 1)
-    wait_for(lambda: "begin" in kinds(bridge.events[start:]), what="the touch")
+    start = start_pull(page, bridge)
     # the session ends from the runtime's side, the trigger still held
     page.evaluate("() => window.__iwer.activeSession ? window.__iwer.activeSession.end() : "
                   "window.__palpate.xr.exit()")
