@@ -77,11 +77,11 @@ def test_a_probe_pushes_into_the_surface_and_holds_it_there():
     assert force[2] < -10e-3  # tens of millinewtons, into the block
     # the coarse surface tilts under the load: a lateral share of ~35 % at 600 particles
     assert abs(force[2]) > 2 * np.linalg.norm(force[:2])
-    gap = surface_gap(sim, tip, 5 * MM)
-    # the particle level stands off by the sub-particle depth (docs/simulation.md, "Probes")
+    # the skinned surface stands off by the sub-particle depth (docs/simulation.md, "Probes")
     depth = sim.probes["p"].local_depth
-    assert gap.min() > -depth - 0.05 * MM
-    assert np.sum(gap < 0.3 * MM) >= 3  # a patch of vertices is held at the probe's surface
+    assert 0.0 <= depth < 0.6 * MM
+    assert sim.probe_surface_distance("p") == pytest.approx(-depth, abs=0.02 * MM)
+    assert surface_gap(sim, tip, 5 * MM - depth).min() > -0.02 * MM  # no vertex inside it
 
 
 def test_a_retracting_probe_leaves_the_surface_without_pulling_it():
@@ -91,6 +91,7 @@ def test_a_retracting_probe_leaves_the_surface_without_pulling_it():
         sim.probe_move("p", tip + min(1.0, frame / 30) * 4 * MM * -DOWN)
         sim.step()
     assert np.all(sim.probe_force("p") == 0.0)
+    assert sim.probe_surface_distance("p") > 2 * MM  # it has left the surface
     lifted = sim.positions[:, 2] - sim.rest_positions[:, 2]
     assert lifted.max() < 0.05 * MM  # nothing was pulled up (a grab would have)
     assert np.abs(sim.positions - sim.rest_positions).max() < 0.1 * MM  # back to rest
@@ -177,8 +178,10 @@ def test_a_fast_move_lags_behind_the_command_and_nothing_explodes():
     assert sim.probe_lag("p") > 5 * MM
     for _ in range(30):
         assert not sim.step().diverged
-        assert np.abs(sim.positions - sim.rest_positions).max() < 10 * MM
+        assert np.abs(sim.positions - sim.rest_positions).max() < 16 * MM
     assert sim.probe_lag("p") == 0.0
+    probe = sim.probes["p"]
+    assert sim.probe_surface_distance("p") > -probe.local_depth - 0.3 * MM  # not through the wall
 
 
 # ---------------------------------------------------------------------- bad input

@@ -33,7 +33,7 @@ import numpy as np
 
 from msgs_py.model_file import DualModel
 
-from .contact_kernels import Contacts, Probes
+from .contact_kernels import Contacts, Probes, closest_on_triangle as _closest_on_triangle
 from .skinning import top_k_weights, vertex_normals
 from .virtual import ProbeState
 
@@ -150,7 +150,14 @@ class ProbeSet:
             ptr = np.zeros(n + 1, dtype=np.int64)
             np.cumsum(np.bincount(owner, minlength=n), out=ptr[1:])
             vertex_of = np.nonzero(used)[0][order]
-            self._mesh = (bones, weights, offsets, normals.astype(np.float64), reach, ptr, vertex_of)
+            faces = np.asarray(m.faces, dtype=np.int64).reshape(-1, 3)
+            corner = faces.ravel()
+            face_order = np.argsort(corner, kind="stable")
+            face_ptr = np.zeros(vertices.shape[0] + 1, dtype=np.int64)
+            np.cumsum(np.bincount(corner, minlength=vertices.shape[0]), out=face_ptr[1:])
+            face_of = face_order // 3
+            self._mesh = (bones, weights, offsets, normals.astype(np.float64), reach, ptr, vertex_of,
+                          faces, face_ptr, face_of)
         return self._mesh
 
     def skinned(self, vertices: np.ndarray, positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
@@ -194,6 +201,24 @@ class ProbeSet:
             raise KeyError(f"no probe {probe_id!r}")
         return self.probes[probe_id]
 
+    def surface_distance(self, probe_id: str, positions: np.ndarray, rotations: np.ndarray) -> float:
+        """Signed distance (m) from the probe's surface (its full radius, where its contact is
+        now) to the nearest point of the skinned surface; negative where the surface is inside.
+        ``inf`` when no triangle is near."""
+        state = self._get(probe_id)
+        faces, face_ptr, face_of = self._surface()[7:]
+        near = self._faces_of(self._near(state, positions, state.radius), face_ptr, face_of)
+        if near.size == 0:
+            return float("inf")
+        corners = np.unique(faces[near])
+        points = np.zeros((faces.max() + 1, 3))
+        points[corners] = self.skinned(corners, positions, rotations)
+        best = np.inf
+        for a, b, c in faces[near]:
+            best = min(best, _triangle_distance(points[a], points[b], points[c], state.current,
+                                                state.current_axis, state.length))
+        return float(best - state.radius)
+
     def lag(self, probe_id: str) -> float:
         """How far (m) the contact's pose trails the commanded one."""
         state = self._get(probe_id)
@@ -203,7 +228,7 @@ class ProbeSet:
 
     def _near(self, state: ProbeState, positions: np.ndarray, margin: float) -> np.ndarray:
         """Vertices that can come within ``state.radius`` of the probe's swept pose."""
-        reach, ptr, vertex_of = self._surface()[4:]
+        reach, ptr, vertex_of = self._surface()[4:7]
         ends = np.array([state.current, state.centre, state.current + state.length * state.current_axis,
                          state.centre + state.length * state.axis])
         a = ends.min(axis=0) - state.radius - margin
@@ -246,15 +271,20 @@ class ProbeSet:
             rows.append((p, near))
             if state.current_radius < state.radius and not self._inside(state, near, positions, rotations):
                 state.current_radius = min(state.radius, state.current_radius + step)
-        bones, weights, offsets, normals = self._surface()[:4]
-        vertices = np.concatenate([r[1] for r in rows]) if rows else np.zeros(0, dtype=np.int64)
+        bones, weights, offsets = self._surface()[:3]
+        faces, face_ptr, face_of = self._surface()[7:]
+        rows = [(p, self._faces_of(near, face_ptr, face_of)) for p, near in rows]
+        chosen = np.concatenate([r[1] for r in rows])
         owner = np.concatenate([np.full(len(r[1]), r[0], dtype=np.uint32) for r in rows])
+        vertices, local = np.unique(faces[chosen], return_inverse=True)
         stick, sticking = self._sticks(states, rows)
+        k = bones.shape[1]
         contacts = Contacts(particle=self._rank[bones[vertices]].astype(np.uint32),
                             weight=np.ascontiguousarray(weights[vertices]),
                             offset=np.ascontiguousarray(offsets[vertices]),
-                            normal=np.ascontiguousarray(normals[vertices]), probe=owner,
-                            stick=stick, sticking=sticking, touching=np.zeros(len(vertices), dtype=np.uint8))
+                            face=np.ascontiguousarray(local.reshape(-1, 3).astype(np.uint32)), probe=owner,
+                            stick=stick, sticking=sticking, touching=np.zeros(len(chosen), dtype=np.uint8),
+                            bones=np.zeros(3 * k, dtype=np.int64), shares=np.zeros(3 * k))
         q = len(states)
         local = np.array([s.local_depth for s in states])
         radius1 = np.array([s.current_radius for s in states])
@@ -265,8 +295,17 @@ class ProbeSet:
                         radius1=np.maximum(radius1 - local, 0.25 * radius1),
                         friction=np.array([s.friction for s in states]), tip=np.zeros((q, 3)),
                         end=np.zeros((q, 3)), radius=np.zeros(q), force=np.zeros((q, 3)))
-        self._last = (states, rows, vertices)
+        self._last = (states, rows, faces)
         return contacts, probes
+
+    @staticmethod
+    def _faces_of(near: np.ndarray, face_ptr: np.ndarray, face_of: np.ndarray) -> np.ndarray:
+        """(sorted, unique) triangles with a corner among the vertices ``near``."""
+        if near.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        counts = face_ptr[near + 1] - face_ptr[near]
+        starts = np.repeat(face_ptr[near] - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+        return np.unique(face_of[starts])
 
     def _inside(self, state: ProbeState, near: np.ndarray, positions: np.ndarray,
                 rotations: np.ndarray) -> bool:
@@ -285,9 +324,9 @@ class ProbeSet:
             state = states[p]
             stick = np.zeros((len(near), 3))
             flag = np.zeros(len(near), dtype=np.uint8)
-            if state.friction > 0.0 and state.stick_vertex.size:
-                where = np.searchsorted(near, state.stick_vertex)
-                found = (where < len(near)) & (near[np.minimum(where, len(near) - 1)] == state.stick_vertex)
+            if state.friction > 0.0 and state.stick_face.size and len(near):
+                where = np.searchsorted(near, state.stick_face)
+                found = (where < len(near)) & (near[np.minimum(where, len(near) - 1)] == state.stick_face)
                 stick[where[found]] = state.stick_point[found]
                 flag[where[found]] = 1
             parts.append(stick)
@@ -296,21 +335,21 @@ class ProbeSet:
                 np.concatenate(flags) if flags else np.zeros(0, dtype=np.uint8))
 
     def finish(self, contacts: Contacts, probes: Probes) -> None:
-        """Read the step's forces and the vertices that stick back into the probes."""
-        states, rows, vertices = self._last
+        """Read the step's forces and the triangles that stick back into the probes."""
+        states, rows, faces = self._last
         bones, weights = self._surface()[:2]
         start = 0
         for p, near in rows:
             state = states[p]
             self.forces[state.probe_id] = probes.force[p].copy()
             stop = start + len(near)
-            touched = near[contacts.touching[start:stop] == 1]
+            touched = np.unique(faces[near[contacts.touching[start:stop] == 1]])
             target = self._local_depth(state, float(np.linalg.norm(probes.force[p])),
                                        bones[touched], weights[touched])
             state.local_depth += LOCAL_RELAXATION * (target - state.local_depth)
             if state.friction > 0.0:
                 held = np.nonzero(contacts.sticking[start:stop])[0]
-                state.stick_vertex = near[held].astype(np.int64)
+                state.stick_face = near[held].astype(np.int64)
                 state.stick_point = contacts.stick[start:stop][held].copy()
             start = stop
 
@@ -351,6 +390,18 @@ class ProbeSet:
     def clear(self) -> None:
         self.probes.clear()
         self.forces.clear()
+
+
+def _triangle_distance(a, b, c, tip, axis, length) -> float:
+    """Distance from the segment tip .. tip + length * axis to triangle abc (as the kernel finds it)."""
+    s = np.asarray(tip, dtype=np.float64)
+    for _ in range(2 if length > 0.0 else 1):
+        u, v, w = _closest_on_triangle(*s, *a, *b, *c)
+        point = u * a + v * b + w * c
+        t = float(np.clip((point - tip) @ axis, 0.0, length)) if length > 0.0 else 0.0
+        s = tip + t * axis
+    u, v, w = _closest_on_triangle(*s, *a, *b, *c)
+    return float(np.linalg.norm(u * a + v * b + w * c - s))
 
 
 def _segment_distance(points: np.ndarray, tip: np.ndarray, axis: np.ndarray, length: float) -> np.ndarray:

@@ -25,7 +25,7 @@ from .virtual import ProbeState, TouchState
 __all__ = ["SNAPSHOT_FORMAT", "Snapshot", "snapshot_from_arrays", "snapshot_to_arrays"]
 
 #: Version of the array layout of :func:`snapshot_to_arrays`.
-SNAPSHOT_FORMAT = 1
+SNAPSHOT_FORMAT = 2
 
 
 @dataclass(frozen=True, eq=False)

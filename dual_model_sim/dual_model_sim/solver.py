@@ -635,6 +635,12 @@ class Simulation:
         """Probes, id -> state (copies)."""
         return {key: p.copy() for key, p in self._probe_set.probes.items()}
 
+    def probe_surface_distance(self, probe_id: str) -> float:
+        """Signed distance (m) from probe ``probe_id``'s surface to the deformed (skinned) surface
+        nearest it: ~0 while it presses (the sub-particle depth: ``probes[id].local_depth``),
+        positive once it has let go, negative inside; ``KeyError`` if unknown."""
+        return self._probe_set.surface_distance(probe_id, self.positions, _matrices(self.orientations))
+
     def probe_lag(self, probe_id: str) -> float:
         """How far (m) probe ``probe_id``'s contact trails its commanded pose (a fast move)."""
         return self._probe_set.lag(probe_id)
