@@ -59,6 +59,15 @@ def surface_gap(sim: Simulation, tip: np.ndarray, radius: float) -> np.ndarray:
     return np.linalg.norm(points - tip, axis=1) - radius
 
 
+def sagitta(sim: Simulation, radius: float) -> float:
+    """How far (m) a sphere of ``radius`` resting on a typical top-face triangle (circumradius
+    edge / √3) reaches in past its corners: the most it sinks into the surface between vertices."""
+    model = sim.model
+    f = model.faces[np.all(np.abs(model.vertices[model.faces][:, :, 2] - TOP[2]) < 0.05 * MM, axis=1)]
+    edge = float(np.mean(np.linalg.norm(model.vertices[f[:, [1, 2, 0]]] - model.vertices[f], axis=2)))
+    return (edge / np.sqrt(3.0)) ** 2 / (2.0 * radius)
+
+
 def _rotations(sim: Simulation) -> np.ndarray:
     q = sim.orientations
     x, y, z, w = q.T
@@ -80,8 +89,10 @@ def test_a_probe_pushes_into_the_surface_and_holds_it_there():
     # the skinned surface stands off by the sub-particle depth (docs/simulation.md, "Probes")
     depth = sim.probes["p"].local_depth
     assert 0.0 <= depth < 0.6 * MM
-    assert sim.probe_surface_distance("p") == pytest.approx(-depth, abs=0.02 * MM)
     assert surface_gap(sim, tip, 5 * MM - depth).min() > -0.02 * MM  # no vertex inside it
+    # between the vertices a flat triangle reaches in by its sagitta (the block's are ~4 mm)
+    distance = sim.probe_surface_distance("p")
+    assert -depth - sagitta(sim, 5 * MM) < distance < -depth + 0.02 * MM
 
 
 def test_a_retracting_probe_leaves_the_surface_without_pulling_it():
@@ -181,7 +192,8 @@ def test_a_fast_move_lags_behind_the_command_and_nothing_explodes():
         assert np.abs(sim.positions - sim.rest_positions).max() < 16 * MM
     assert sim.probe_lag("p") == 0.0
     probe = sim.probes["p"]
-    assert sim.probe_surface_distance("p") > -probe.local_depth - 0.3 * MM  # not through the wall
+    # not through the wall: no deeper than between the vertices of a flat triangle
+    assert sim.probe_surface_distance("p") > -probe.local_depth - sagitta(sim, 5 * MM) - 0.05 * MM
 
 
 # ---------------------------------------------------------------------- bad input

@@ -47,6 +47,9 @@ MAX_STEP_FRACTION = 0.5
 CONTACT_INFLUENCES = 8
 #: Candidate reach allowance: a vertex's skinned distance from its bone may grow this much.
 REACH_SLACK = 1.5
+#: Candidate triangles are gathered this many radii farther out and reused until the probe and
+#: the surface have moved that much (a Verlet list: the gathering cost 0.8 ms a step).
+CANDIDATE_SLACK = 0.5
 #: κ of the sub-particle compliance: the particles near a contact indent like a flat punch of
 #: radius κ L (L = their size); fitted once on the block (docs/simulation.md, "Probes").
 LOCAL_SPREAD = 0.68
@@ -113,6 +116,7 @@ class ProbeSet:
         self._rank = rank
         self._rest = rest
         self._mesh: tuple | None = None  # built on the first probe
+        self._cache: tuple | None = None  # the candidates (:meth:`_build`)
         self._volume = np.zeros(rest.shape[0])
         self._moduli = np.zeros(rest.shape[0])
         self._poisson = 0.0
@@ -238,8 +242,9 @@ class ProbeSet:
         particles = np.nonzero(inside)[0]
         if particles.size == 0:
             return np.zeros(0, dtype=np.int64)
-        pieces = [vertex_of[ptr[j]:ptr[j + 1]] for j in particles]
-        return np.unique(np.concatenate(pieces))
+        counts = ptr[particles + 1] - ptr[particles]
+        starts = np.repeat(ptr[particles] - np.cumsum(counts) + counts, counts) + np.arange(counts.sum())
+        return np.unique(vertex_of[starts])
 
     def _clearance(self, state: ProbeState, positions: np.ndarray, rotations: np.ndarray, limit: float) -> float:
         """Distance from the probe's current segment to the nearest surface vertex (at most ``limit``)."""
@@ -250,41 +255,35 @@ class ProbeSet:
         return min(limit, float(np.min(_segment_distance(points, state.current, state.current_axis,
                                                          state.length))))
 
-    def prepare(self, positions: np.ndarray, rotations: np.ndarray, *, time_step: float, substeps: int,
-                max_speed: float) -> tuple[Contacts, Probes] | None:
-        """The kernel's arrays for the next step (None without probes); advances the contact poses."""
+    def prepare(self, positions: np.ndarray, rotations, *, time_step: float, substeps: int,
+                speed: float) -> tuple[Contacts, Probes] | None:
+        """The kernel's arrays for the next step (None without probes); advances the contact poses.
+
+        ``rotations``: a function giving the particles' (P, 3, 3) rotations (model order), called
+        only while a probe grows; ``speed``: the fastest particle's speed now, m/s (with the
+        probe's own bounded move, how far the surface can come towards it during the step)."""
         if not self.probes:
             return None
         states = list(self.probes.values())
         tip0 = np.array([s.current for s in states])
         axis0 = np.array([s.current_axis for s in states])
         radius0 = np.array([s.current_radius for s in states])
-        margin = max_speed * time_step
-        rows = []
-        for p, state in enumerate(states):
+        margin = 2.0 * speed * time_step + 0.1 * max(s.radius for s in states)
+        steps = []
+        for state in states:
             step = MAX_STEP_FRACTION * state.radius * substeps
             move = state.centre - state.current
             distance = float(np.linalg.norm(move))
             state.current = state.centre.copy() if distance <= step else state.current + move * (step / distance)
             state.current_axis = state.axis.copy()  # a turn about the tip moves the shaft; bounded by its length
-            near = self._near(state, positions, margin + step)
-            rows.append((p, near))
-            if state.current_radius < state.radius and not self._inside(state, near, positions, rotations):
-                state.current_radius = min(state.radius, state.current_radius + step)
-        bones, weights, offsets = self._surface()[:3]
-        faces, face_ptr, face_of = self._surface()[7:]
-        rows = [(p, self._faces_of(near, face_ptr, face_of)) for p, near in rows]
-        chosen = np.concatenate([r[1] for r in rows])
-        owner = np.concatenate([np.full(len(r[1]), r[0], dtype=np.uint32) for r in rows])
-        vertices, local = np.unique(faces[chosen], return_inverse=True)
-        stick, sticking = self._sticks(states, rows)
-        k = bones.shape[1]
-        contacts = Contacts(particle=self._rank[bones[vertices]].astype(np.uint32),
-                            weight=np.ascontiguousarray(weights[vertices]),
-                            offset=np.ascontiguousarray(offsets[vertices]),
-                            face=np.ascontiguousarray(local.reshape(-1, 3).astype(np.uint32)), probe=owner,
-                            stick=stick, sticking=sticking, touching=np.zeros(len(chosen), dtype=np.uint8),
-                            bones=np.zeros(3 * k, dtype=np.int64), shares=np.zeros(3 * k))
+            steps.append(step)
+            if state.current_radius < state.radius:
+                near = self._near(state, positions, margin + step)
+                if not self._inside(state, near, positions, rotations()):
+                    state.current_radius = min(state.radius, state.current_radius + step)
+        if not self._cache_holds(states, positions):
+            self._build(states, positions, [margin + step for step in steps])
+        contacts, rows, faces = self._cache[-3:]
         q = len(states)
         local = np.array([s.local_depth for s in states])
         radius1 = np.array([s.current_radius for s in states])
@@ -297,6 +296,55 @@ class ProbeSet:
                         end=np.zeros((q, 3)), radius=np.zeros(q), force=np.zeros((q, 3)))
         self._last = (states, rows, faces)
         return contacts, probes
+
+    def _cache_holds(self, states, positions: np.ndarray) -> bool:
+        """The candidates built last still cover the step: the same probes, and no probe nor
+        surface point has moved more than the slack they were built with."""
+        if self._cache is None:
+            return False
+        ids, built_x, poses, slack = self._cache[:4]
+        if ids != [s.probe_id for s in states]:
+            return False
+        surface = float(np.sqrt(np.max(np.einsum("ij,ij->i", positions - built_x, positions - built_x))))
+        for state, (tip, axis, radius), room in zip(states, poses, slack):
+            moved = (float(np.linalg.norm(state.current - tip)) + state.length * float(np.linalg.norm(state.current_axis - axis))
+                     + max(0.0, state.current_radius - radius))
+            if moved + surface > room:
+                return False
+        return True
+
+    def _build(self, states, positions: np.ndarray, margins) -> None:
+        """Candidate vertices and triangles of every probe, with :data:`CANDIDATE_SLACK` radii to
+        spare (kept while they hold, :meth:`_cache_holds`).  The kernel visits them in increasing
+        order per probe, and a candidate out of reach changes nothing, so a larger set gives the
+        same bits as a smaller one (a restored simulation, which builds anew, matches)."""
+        bones, weights, offsets = self._surface()[:3]
+        faces, face_ptr, face_of = self._surface()[7:]
+        slack = [CANDIDATE_SLACK * s.radius for s in states]
+        rows, face_rows, start = [], [], 0
+        for p, (state, margin, room) in enumerate(zip(states, margins, slack)):
+            near = self._near(state, positions, margin + room)
+            chosen = self._faces_of(near, face_ptr, face_of)
+            corners = np.unique(np.concatenate([near, faces[chosen].ravel()]))
+            rows.append((p, corners))
+            face_rows.append((p, np.searchsorted(corners, faces[chosen]) + start))
+            start += len(corners)
+        vertices = np.concatenate([r[1] for r in rows])
+        owner = np.concatenate([np.full(len(r[1]), r[0], dtype=np.uint32) for r in rows])
+        stick, sticking = self._sticks(states, rows)
+        k = bones.shape[1]
+        contacts = Contacts(particle=self._rank[bones[vertices]].astype(np.uint32),
+                            weight=np.ascontiguousarray(weights[vertices]),
+                            offset=np.ascontiguousarray(offsets[vertices]), probe=owner,
+                            stick=stick, sticking=sticking, touching=np.zeros(len(vertices), dtype=np.uint8),
+                            face=np.ascontiguousarray(np.concatenate([f[1] for f in face_rows]).reshape(-1, 3)
+                                                      .astype(np.uint32)),
+                            face_probe=np.concatenate([np.full(len(f[1]), f[0], dtype=np.uint32)
+                                                       for f in face_rows]),
+                            bones=np.zeros(3 * k, dtype=np.int64), shares=np.zeros(3 * k),
+                            rotated=np.zeros((len(vertices), k, 3)))
+        poses = [(s.current.copy(), s.current_axis.copy(), s.current_radius) for s in states]
+        self._cache = ([s.probe_id for s in states], positions.copy(), poses, slack, contacts, rows, faces)
 
     @staticmethod
     def _faces_of(near: np.ndarray, face_ptr: np.ndarray, face_of: np.ndarray) -> np.ndarray:
@@ -324,9 +372,9 @@ class ProbeSet:
             state = states[p]
             stick = np.zeros((len(near), 3))
             flag = np.zeros(len(near), dtype=np.uint8)
-            if state.friction > 0.0 and state.stick_face.size and len(near):
-                where = np.searchsorted(near, state.stick_face)
-                found = (where < len(near)) & (near[np.minimum(where, len(near) - 1)] == state.stick_face)
+            if state.friction > 0.0 and state.stick_vertex.size and len(near):
+                where = np.searchsorted(near, state.stick_vertex)
+                found = (where < len(near)) & (near[np.minimum(where, len(near) - 1)] == state.stick_vertex)
                 stick[where[found]] = state.stick_point[found]
                 flag[where[found]] = 1
             parts.append(stick)
@@ -335,7 +383,7 @@ class ProbeSet:
                 np.concatenate(flags) if flags else np.zeros(0, dtype=np.uint8))
 
     def finish(self, contacts: Contacts, probes: Probes) -> None:
-        """Read the step's forces and the triangles that stick back into the probes."""
+        """Read the step's forces and the vertices that stick back into the probes."""
         states, rows, faces = self._last
         bones, weights = self._surface()[:2]
         start = 0
@@ -343,13 +391,13 @@ class ProbeSet:
             state = states[p]
             self.forces[state.probe_id] = probes.force[p].copy()
             stop = start + len(near)
-            touched = np.unique(faces[near[contacts.touching[start:stop] == 1]])
+            touched = near[contacts.touching[start:stop] == 1]
             target = self._local_depth(state, float(np.linalg.norm(probes.force[p])),
                                        bones[touched], weights[touched])
             state.local_depth += LOCAL_RELAXATION * (target - state.local_depth)
             if state.friction > 0.0:
                 held = np.nonzero(contacts.sticking[start:stop])[0]
-                state.stick_face = near[held].astype(np.int64)
+                state.stick_vertex = near[held].astype(np.int64)
                 state.stick_point = contacts.stick[start:stop][held].copy()
             start = stop
 
@@ -384,10 +432,12 @@ class ProbeSet:
 
     def restore(self, probes) -> None:
         self._surface()
+        self._cache = None
         self.probes = {p.probe_id: p.copy() for p in probes}
         self.forces = {p.probe_id: np.zeros(3) for p in probes}
 
     def clear(self) -> None:
+        self._cache = None
         self.probes.clear()
         self.forces.clear()
 

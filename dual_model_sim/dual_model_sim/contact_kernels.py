@@ -2,17 +2,18 @@
 
 A probe is a rigid sphere or capsule; the contact is with the *skinned* surface, the mesh
 the user sees: vertex v sits at ``p_v = Σ_k w_vk (x_k + R_k d_vk)`` (linear blend skinning
-with the particles as bones, ``d_vk`` = its rest offset from particle k), and a point of a
-triangle at the same blend of its corners' bones.  After every Jacobi particle update,
-:func:`_project_contacts` moves the particles of each triangle reaching into a probe so
-that its point nearest the probe's axis lies on the probe's surface (Gauss–Seidel over the
-candidate triangles; a position projection as in position-based dynamics, hard and
-unilateral).  Triangles, not vertices: a sphere cannot slip between the vertices of a
-stretched surface.  A point's correction Δ is shared by its bones in proportion to
-``W_k / (m_k W'_k)`` (``W_k`` its blended weight, ``W'_k`` the particle update's weight
-per unit mass), the least-energy way to move it by Δ; its force on the body is ``Δ / D``
-with ``D = Σ_k W_k² / (m_k W'_k)``: the particle update's pull-back that the probe holds
-off, summed over the last iteration.
+with the particles as bones, ``d_vk`` = its rest offset from particle k).  After every
+Jacobi particle update, :func:`_project_contacts` moves the particles of each vertex inside
+a probe so that the vertex lies on the probe's surface (Gauss–Seidel over the candidate
+vertices; a position projection as in position-based dynamics, hard and unilateral).
+Vertex v's correction Δ is shared by its bones in proportion to ``w_vk / (m_k W_k)``
+(``W_k`` the particle update's weight per unit mass), the least-energy way to move p_v by
+Δ; its force on the body is ``Δ / D_v`` with ``D_v = Σ_k w_vk² / (m_k W_k)``: the
+particle update's pull-back that the probe holds off, summed over the last iteration.
+The vertices are the contact patch.  A triangle whose interior the probe's axis has slipped
+behind (a sphere between the vertices of a coarse or stretched surface) is pushed back in
+front of it the same way, its point a blend of its corners' bones: no tunnelling.  (Pressing
+whole triangles instead made the block's 4 mm triangles act as flat punches: twice FE's force.)
 Frictionless, only the normal component is corrected, so the surface slides; with
 Coulomb friction μ a vertex keeps its point on the probe while its tangential pull is
 within μ times its normal one, else slides back by that much.
@@ -29,18 +30,20 @@ from .quat_kernels import quat_matrix
 
 
 class Contacts(NamedTuple):
-    """Candidate triangles of one step (those near a probe) and their vertices; C may be 0."""
+    """Candidate vertices and triangles of one step (those near a probe); V, C may be 0."""
 
     particle: np.ndarray  # (V, K) uint32 bones of each candidate vertex (internal order; padding weight 0)
     weight: np.ndarray    # (V, K) float64 skinning weights, rows sum to 1
     offset: np.ndarray    # (V, K, 3) rest offset of the vertex from each bone, m
-    face: np.ndarray      # (C, 3) uint32 the triangle's corners (rows of the vertex arrays), CCW from outside
-    probe: np.ndarray     # (C,) uint32 the probe it may touch
-    stick: np.ndarray     # (C, 3) friction: its contact point on the probe, relative to the tip (in/out)
-    sticking: np.ndarray  # (C,) uint8 friction: 1 while it holds ``stick`` (in/out)
-    touching: np.ndarray  # (C,) uint8 out: 1 if it touched in the last iteration
+    probe: np.ndarray     # (V,) uint32 the probe the vertex may touch
+    stick: np.ndarray     # (V, 3) friction: its point on the probe, relative to the tip (in/out)
+    sticking: np.ndarray  # (V,) uint8 friction: 1 while it holds ``stick`` (in/out)
+    touching: np.ndarray  # (V,) uint8 out: 1 if it touched in the last iteration
+    face: np.ndarray      # (C, 3) uint32 triangles (rows of the vertex arrays, one probe's), CCW from outside
+    face_probe: np.ndarray  # (C,) uint32 the probe of each triangle
     bones: np.ndarray     # (3K,) int64 scratch: a contact point's bones
     shares: np.ndarray    # (3K,) float64 scratch: their weights
+    rotated: np.ndarray   # (V, K, 3) scratch: each offset turned by its bone (fixed while projecting)
 
 
 class Probes(NamedTuple):
@@ -91,7 +94,8 @@ def _closest_on_segment(px: float, py: float, pz: float, a: np.ndarray, b: np.nd
 
 
 @njit(cache=True, inline="always")
-def _skin_vertex(x: np.ndarray, q: np.ndarray, contacts: Contacts, v: int):
+def _skin_vertex(x: np.ndarray, contacts: Contacts, v: int):
+    """Vertex v's skinned position from the bones' positions and its turned offsets."""
     px = 0.0
     py = 0.0
     pz = 0.0
@@ -100,12 +104,25 @@ def _skin_vertex(x: np.ndarray, q: np.ndarray, contacts: Contacts, v: int):
         if w == 0.0:
             continue
         j = contacts.particle[v, k]
-        r = quat_matrix(q[j, 0], q[j, 1], q[j, 2], q[j, 3])
-        dx, dy, dz = contacts.offset[v, k, 0], contacts.offset[v, k, 1], contacts.offset[v, k, 2]
-        px += w * (x[j, 0] + r[0] * dx + r[1] * dy + r[2] * dz)
-        py += w * (x[j, 1] + r[3] * dx + r[4] * dy + r[5] * dz)
-        pz += w * (x[j, 2] + r[6] * dx + r[7] * dy + r[8] * dz)
+        px += w * (x[j, 0] + contacts.rotated[v, k, 0])
+        py += w * (x[j, 1] + contacts.rotated[v, k, 1])
+        pz += w * (x[j, 2] + contacts.rotated[v, k, 2])
     return px, py, pz
+
+
+@njit(cache=True)
+def _turn_offsets(q: np.ndarray, contacts: Contacts) -> None:
+    """``contacts.rotated`` = R_k d_vk of every candidate vertex's bones (orientations held)."""
+    for v in range(contacts.particle.shape[0]):
+        for k in range(contacts.particle.shape[1]):
+            if contacts.weight[v, k] == 0.0:
+                continue
+            j = contacts.particle[v, k]
+            r = quat_matrix(q[j, 0], q[j, 1], q[j, 2], q[j, 3])
+            dx, dy, dz = contacts.offset[v, k, 0], contacts.offset[v, k, 1], contacts.offset[v, k, 2]
+            contacts.rotated[v, k, 0] = r[0] * dx + r[1] * dy + r[2] * dz
+            contacts.rotated[v, k, 1] = r[3] * dx + r[4] * dy + r[5] * dz
+            contacts.rotated[v, k, 2] = r[6] * dx + r[7] * dy + r[8] * dz
 
 
 @njit(cache=True)
@@ -146,101 +163,70 @@ def closest_on_triangle(sx, sy, sz, ax, ay, az, bx, by, bz, cx, cy, cz):
     return 1.0 - v - w, v, w
 
 
+@njit(cache=True, inline="always")
+def _push(x: np.ndarray, mass: np.ndarray, centre: np.ndarray, weight_sum: np.ndarray,
+          touch_weight: np.ndarray, inertia_weight: float, tether_weight: float, bones: np.ndarray,
+          shares: np.ndarray, n_bones: int, cx: float, cy: float, cz: float, force: np.ndarray,
+          terms_out: np.ndarray) -> None:
+    """Move a skinned point by (cx, cy, cz), shared by its bones at least energy; add its force."""
+    spread = 0.0
+    for s_ in range(n_bones):
+        j = bones[s_]
+        spread += shares[s_] * shares[s_] / (mass[j] * (inertia_weight + weight_sum[j] + tether_weight
+                                                        + touch_weight[j]))
+    scale = 1.0 / spread
+    force[0] += cx * scale
+    force[1] += cy * scale
+    force[2] += cz * scale
+    for s_ in range(n_bones):
+        j = bones[s_]
+        share = shares[s_] / (mass[j] * (inertia_weight + weight_sum[j] + tether_weight + touch_weight[j])) * scale
+        x[j, 0] += share * cx
+        x[j, 1] += share * cy
+        x[j, 2] += share * cz
+        m = mass[j]
+        for d in range(3):
+            terms_out[j, 9 + d] = m * (x[j, d] - centre[d])
+
+
 @njit(cache=True)
 def _project_contacts(x: np.ndarray, q: np.ndarray, mass: np.ndarray, centre: np.ndarray,
                       weight_sum: np.ndarray, touch_weight: np.ndarray, inertia_weight: float,
                       tether_weight: float, contacts: Contacts, probes: Probes,
                       terms_out: np.ndarray) -> None:
-    """Push every candidate triangle that reaches into its probe out onto the probe's surface.
+    """Push every candidate vertex inside its probe onto the probe's surface, then every
+    triangle whose interior the probe's axis has slipped behind back in front of it.
 
-    The triangle's point closest to the probe's axis, ``c = Σ_k b_k p_k`` (barycentric b over
-    its skinned corners), is a skinned point with the weights ``Σ_k b_k w_km`` of up to 3K
-    bones; it is moved out along the probe's normal (along the triangle's inward normal
-    where c is inside the triangle, so a probe whose axis slipped up to half a radius behind
-    the face still pushes it the right way).  ``x`` (P, 3) the particle update's positions,
-    moved here; ``q`` their orientations; ``terms_out[j, 9:]`` = m_j (x_j − centre) kept in
-    step.  ``probes.force`` receives each probe's force on the body (N), ``contacts.touching``
-    which triangles touched.  Serial: triangles share particles.
+    The vertices are the contact patch (its force); the triangles only keep a sphere from
+    slipping through a surface between its vertices (a point of a triangle is a skinned point
+    with the blend ``Σ_k b_k w_km`` of its corners' bones).  ``x`` (P, 3) the particle
+    update's positions, moved here; ``q`` their orientations; ``terms_out[j, 9:]`` =
+    m_j (x_j − centre) kept in step.  ``probes.force`` receives each probe's force on the
+    body (N), ``contacts.touching`` which vertices touched.  Serial: they share particles.
     """
     probes.force[:] = 0.0
     k_max = contacts.particle.shape[1]
     bones, shares = contacts.bones, contacts.shares
-    for c in range(contacts.face.shape[0]):
+    _turn_offsets(q, contacts)
+    for c in range(contacts.particle.shape[0]):
         contacts.touching[c] = 0
         p = contacts.probe[c]
         radius = probes.radius[p]
-        a, b, e = contacts.face[c, 0], contacts.face[c, 1], contacts.face[c, 2]
-        ax, ay, az = _skin_vertex(x, q, contacts, a)
-        bx, by, bz = _skin_vertex(x, q, contacts, b)
-        ex, ey, ez = _skin_vertex(x, q, contacts, e)
-        # the axis point nearest the triangle: from its centroid, refined once
-        sx, sy, sz = _closest_on_segment((ax + bx + ex) / 3.0, (ay + by + ey) / 3.0, (az + bz + ez) / 3.0,
-                                         probes.tip[p], probes.end[p])
-        u, v, w = closest_on_triangle(sx, sy, sz, ax, ay, az, bx, by, bz, ex, ey, ez)
-        px, py, pz = u * ax + v * bx + w * ex, u * ay + v * by + w * ey, u * az + v * bz + w * ez
-        if probes.length[p] > 0.0:
-            sx, sy, sz = _closest_on_segment(px, py, pz, probes.tip[p], probes.end[p])
-            u, v, w = closest_on_triangle(sx, sy, sz, ax, ay, az, bx, by, bz, ex, ey, ez)
-            px, py, pz = u * ax + v * bx + w * ex, u * ay + v * by + w * ey, u * az + v * bz + w * ez
-        # outward normal of the triangle (counter-clockwise seen from outside)
-        fx = (by - ay) * (ez - az) - (bz - az) * (ey - ay)
-        fy = (bz - az) * (ex - ax) - (bx - ax) * (ez - az)
-        fz = (bx - ax) * (ey - ay) - (by - ay) * (ex - ax)
-        norm = np.sqrt(fx * fx + fy * fy + fz * fz)
-        if norm == 0.0:
+        vx, vy, vz = _skin_vertex(x, contacts, c)
+        sx, sy, sz = _closest_on_segment(vx, vy, vz, probes.tip[p], probes.end[p])
+        nx, ny, nz = vx - sx, vy - sy, vz - sz
+        distance = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if distance >= radius or distance <= 1e-9 * radius:
             contacts.sticking[c] = 0
             continue
-        fx, fy, fz = fx / norm, fy / norm, fz / norm
-        height = (sx - px) * fx + (sy - py) * fy + (sz - pz) * fz  # the axis in front of the face: > 0
-        interior = u > 0.0 and v > 0.0 and w > 0.0
-        if interior:
-            if height >= radius or height < -0.5 * radius:
-                contacts.sticking[c] = 0
-                continue
-            nx, ny, nz = -fx, -fy, -fz
-            depth = radius - height
-        else:
-            nx, ny, nz = px - sx, py - sy, pz - sz
-            distance = np.sqrt(nx * nx + ny * ny + nz * nz)
-            if distance >= radius or height <= 0.0 or distance == 0.0:
-                contacts.sticking[c] = 0
-                continue
-            nx, ny, nz = nx / distance, ny / distance, nz / distance
-            depth = radius - distance
-        # the contact point's bones and weights (merged), and its spread D = Σ W² / (m W)
-        n_bones = 0
-        for corner in range(3):
-            vertex = contacts.face[c, corner]
-            bary = u if corner == 0 else (v if corner == 1 else w)
-            if bary == 0.0:
-                continue
-            for k in range(k_max):
-                weight = contacts.weight[vertex, k] * bary
-                if weight == 0.0:
-                    continue
-                j = contacts.particle[vertex, k]
-                found = -1
-                for s_ in range(n_bones):
-                    if bones[s_] == j:
-                        found = s_
-                        break
-                if found < 0:
-                    bones[n_bones] = j
-                    shares[n_bones] = weight
-                    n_bones += 1
-                else:
-                    shares[found] += weight
-        spread = 0.0
-        for s_ in range(n_bones):
-            j = bones[s_]
-            spread += shares[s_] * shares[s_] / (mass[j] * (inertia_weight + weight_sum[j] + tether_weight
-                                                            + touch_weight[j]))
+        nx, ny, nz = nx / distance, ny / distance, nz / distance
+        depth = radius - distance
         cx, cy, cz = depth * nx, depth * ny, depth * nz
         mu = probes.friction[p]
         if mu > 0.0:
-            # where the contact point lands, relative to the tip, against where it sticks
+            # where the vertex lands, relative to the tip, against where it sticks
             tip = probes.tip[p]
-            lx, ly, lz = px + cx - tip[0], py + cy - tip[1], pz + cz - tip[2]
+            lx, ly, lz = vx + cx - tip[0], vy + cy - tip[1], vz + cz - tip[2]
             if contacts.sticking[c] == 1:
                 tx = contacts.stick[c, 0] - lx
                 ty = contacts.stick[c, 1] - ly
@@ -257,16 +243,56 @@ def _project_contacts(x: np.ndarray, q: np.ndarray, mass: np.ndarray, centre: np
             contacts.stick[c, 0], contacts.stick[c, 1], contacts.stick[c, 2] = lx, ly, lz
             contacts.sticking[c] = 1
         contacts.touching[c] = 1
-        scale = 1.0 / spread
-        probes.force[p, 0] += cx * scale
-        probes.force[p, 1] += cy * scale
-        probes.force[p, 2] += cz * scale
-        for s_ in range(n_bones):
-            j = bones[s_]
-            share = shares[s_] / (mass[j] * (inertia_weight + weight_sum[j] + tether_weight + touch_weight[j])) * scale
-            x[j, 0] += share * cx
-            x[j, 1] += share * cy
-            x[j, 2] += share * cz
-            m = mass[j]
-            for d in range(3):
-                terms_out[j, 9 + d] = m * (x[j, d] - centre[d])
+        n_bones = 0
+        for k in range(k_max):
+            if contacts.weight[c, k] != 0.0:
+                bones[n_bones] = contacts.particle[c, k]
+                shares[n_bones] = contacts.weight[c, k]
+                n_bones += 1
+        _push(x, mass, centre, weight_sum, touch_weight, inertia_weight, tether_weight, bones, shares,
+              n_bones, cx, cy, cz, probes.force[p], terms_out)
+    for c in range(contacts.face.shape[0]):
+        p = contacts.face_probe[c]
+        radius = probes.radius[p]
+        a, b, e = contacts.face[c, 0], contacts.face[c, 1], contacts.face[c, 2]
+        ax, ay, az = _skin_vertex(x, contacts, a)
+        bx, by, bz = _skin_vertex(x, contacts, b)
+        ex, ey, ez = _skin_vertex(x, contacts, e)
+        sx, sy, sz = _closest_on_segment((ax + bx + ex) / 3.0, (ay + by + ey) / 3.0, (az + bz + ez) / 3.0,
+                                         probes.tip[p], probes.end[p])
+        u, v, w = closest_on_triangle(sx, sy, sz, ax, ay, az, bx, by, bz, ex, ey, ez)
+        if not (u > 0.0 and v > 0.0 and w > 0.0):
+            continue
+        px, py, pz = u * ax + v * bx + w * ex, u * ay + v * by + w * ey, u * az + v * bz + w * ez
+        fx = (by - ay) * (ez - az) - (bz - az) * (ey - ay)
+        fy = (bz - az) * (ex - ax) - (bx - ax) * (ez - az)
+        fz = (bx - ax) * (ey - ay) - (by - ay) * (ex - ax)
+        norm = np.sqrt(fx * fx + fy * fy + fz * fz)
+        if norm == 0.0:
+            continue
+        fx, fy, fz = fx / norm, fy / norm, fz / norm
+        height = (sx - px) * fx + (sy - py) * fy + (sz - pz) * fz  # the axis in front of the face: > 0
+        if height >= 0.0 or height < -0.5 * radius:
+            continue
+        n_bones = 0
+        for corner in range(3):
+            vertex = contacts.face[c, corner]
+            bary = u if corner == 0 else (v if corner == 1 else w)
+            for k in range(k_max):
+                weight = contacts.weight[vertex, k] * bary
+                if weight == 0.0:
+                    continue
+                j = contacts.particle[vertex, k]
+                found = -1
+                for s_ in range(n_bones):
+                    if bones[s_] == j:
+                        found = s_
+                        break
+                if found < 0:
+                    bones[n_bones] = j
+                    shares[n_bones] = weight
+                    n_bones += 1
+                else:
+                    shares[found] += weight
+        _push(x, mass, centre, weight_sum, touch_weight, inertia_weight, tether_weight, bones, shares,
+              n_bones, height * fx, height * fy, height * fz, probes.force[p], terms_out)

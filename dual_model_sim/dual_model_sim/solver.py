@@ -727,8 +727,9 @@ class Simulation:
         contact = None
         if self._probe_set.probes:
             x = self.positions
-            contact = self._probe_set.prepare(x, _matrices(self.orientations), time_step=prm.time_step,
-                                              substeps=prm.substeps, max_speed=prm.max_speed)
+            speed = float(np.sqrt(np.max(np.einsum("ij,ij->i", self._v, self._v))))
+            contact = self._probe_set.prepare(x, lambda: _matrices(self.orientations), time_step=prm.time_step,
+                                              substeps=prm.substeps, speed=speed)
         with self.kernel_threads.call() as (threads, run):
             run._integrate(self._state, self._groups_by_threads[threads], self._links, settings, work,
                            volume, *(contact or (None, None)))

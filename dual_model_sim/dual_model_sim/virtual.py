@@ -88,8 +88,8 @@ class ProbeState:
         m: how far the surface under the probe gives beyond what the particles show (the
         sub-particle compliance of :mod:`dual_model_sim.contact`); the contact acts with the
         radius ``current_radius - local_depth`` on the skinned surface.
-    stick_face : (k,) int64
-        Friction only: the surface triangles sticking to the probe.
+    stick_vertex : (k,) int64
+        Friction only: the surface vertices sticking to the probe.
     stick_point : (k, 3) float64
         Where each sticks, in the probe's frame (relative to ``current``), m.
     """
@@ -104,22 +104,22 @@ class ProbeState:
     current_axis: np.ndarray
     current_radius: float
     local_depth: float = 0.0
-    stick_face: np.ndarray | None = None
+    stick_vertex: np.ndarray | None = None
     stick_point: np.ndarray | None = None
 
     #: The ragged arrays of a snapshot: (name, width or None, dtype).
-    ARRAYS = (("stick_face", None, np.int64), ("stick_point", 3, np.float64))
+    ARRAYS = (("stick_vertex", None, np.int64), ("stick_point", 3, np.float64))
     _VECTORS = ("centre", "axis", "current", "current_axis")
 
     def __post_init__(self) -> None:
         for name in self._VECTORS:
             setattr(self, name, np.array(getattr(self, name), dtype=np.float64).reshape(3))
-        self.stick_face = (np.zeros(0, dtype=np.int64) if self.stick_face is None
-                             else np.asarray(self.stick_face, dtype=np.int64).reshape(-1))
+        self.stick_vertex = (np.zeros(0, dtype=np.int64) if self.stick_vertex is None
+                             else np.asarray(self.stick_vertex, dtype=np.int64).reshape(-1))
         self.stick_point = (np.zeros((0, 3)) if self.stick_point is None
                             else np.asarray(self.stick_point, dtype=np.float64).reshape(-1, 3))
-        if len(self.stick_face) != len(self.stick_point):
-            raise ValueError(f"probe {self.probe_id!r}: {len(self.stick_face)} sticking triangles "
+        if len(self.stick_vertex) != len(self.stick_point):
+            raise ValueError(f"probe {self.probe_id!r}: {len(self.stick_vertex)} sticking vertices "
                              f"but {len(self.stick_point)} points")
 
     def to_json(self) -> dict:
@@ -147,5 +147,5 @@ class ProbeState:
         return cls(probe_id=probe_id, **scalars, **vectors, **arrays)
 
     def copy(self) -> "ProbeState":
-        return ProbeState(**{**self.to_json(), "stick_face": self.stick_face.copy(),
+        return ProbeState(**{**self.to_json(), "stick_vertex": self.stick_vertex.copy(),
                              "stick_point": self.stick_point.copy()})
