@@ -47,5 +47,6 @@ palpate_bridge:
     device.max_stiffness: 400.0  # cap of the local model's stiffness between sim frames [N/m]
     device.sim_timeout_s: 0.1    # no sim force for this long: the force goes to zero [s]
     device.force_on_start: false # render force from the start (else call ~/enable_force on the haptic node)
-    device.contact: true         # the surface pushes back where the tool enters it, without grabbing
+    device.contact: true         # the free tool is a probe (/probes): it presses the surface, slides, lets go
+    device.tool_radius: 0.003    # radius of the tool's probe [m]: at least the surface's edge length
     device.speed: 0.05           # spacemouse: tool speed at full deflection [m/s]

@@ -1,6 +1,6 @@
-"""The haptic node over real Fast DDS: a scripted device presses, grabs and pins the sim's
-heart and feels its force; bad device input is refused and zeroes the force; a stop sends
-a zero wrench last."""
+"""The haptic node over real Fast DDS: a scripted device presses with its probe, grabs and
+pins the sim's heart and feels its force; the probe's force is rendered, other probes' are
+not; bad device input is refused and zeroes the force; a stop sends a zero wrench last."""
 
 from __future__ import annotations
 
@@ -24,11 +24,13 @@ from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import Joy  # noqa: E402
 from std_msgs.msg import UInt8MultiArray  # noqa: E402
 from std_srvs.srv import SetBool  # noqa: E402
-from visualization_msgs.msg import InteractiveMarkerFeedback  # noqa: E402
+from visualization_msgs.msg import InteractiveMarkerFeedback, MarkerArray  # noqa: E402
 
 from dual_model_sim.sim_node import SimNode  # noqa: E402
-from msgs_py import codecs, diagnostics, names, qos  # noqa: E402
+from msgs_py import codecs, diagnostics, names, probes, qos  # noqa: E402
+from msgs_py.values import PROBE_ADD, PROBE_DELETE  # noqa: E402
 from touch_bridge.haptic_node import HapticNode  # noqa: E402
+from touch_bridge.haptics import Surface  # noqa: E402
 from touch_bridge.sim_device_node import SimulatedDevice, surface_target  # noqa: E402
 
 POSE, JOY, FORCE = "/test_device/pose", "/test_device/joy", "/test_device/force_command"
@@ -42,7 +44,10 @@ def _haptic(ros, **overrides):
 
 
 def _sim_with_model(ros, model):
-    sim = ros.add(SimNode(context=ros.context, parameter_overrides=[Parameter("state_dir", value="")]))
+    # A tether holds the body where it is: a probe only pushes, and an unheld body would drift away.
+    sim = ros.add(SimNode(context=ros.context, parameter_overrides=[
+        Parameter("state_dir", value=""), Parameter("solver.tether", value=True),
+        Parameter("solver.tether_compliance", value=1e-3)]))
     pub = ros.node.create_publisher(UInt8MultiArray, names.DUAL_MODEL, qos.MODEL)
     pub.publish(codecs.model_to_msg(model))
     ros.spin_until(lambda: sim.session.version == model.version, what="the sim to take the model")
@@ -54,12 +59,28 @@ def test_a_scripted_device_presses_grabs_and_pins_and_feels_the_heart(ros):
     sim, _ = _sim_with_model(ros, model)
     haptic = _haptic(ros)
     touches = subscribe(ros, InteractiveMarkerFeedback, names.TOUCH, qos.TOUCH)
+    markers = subscribe(ros, MarkerArray, names.PROBES, qos.PROBES)
+    probe_forces = subscribe(ros, WrenchStamped, names.probe_force_topic(), qos.PROBE_FORCE)
     device = ros.add(SimulatedDevice(context=ros.context, parameter_overrides=[
         Parameter("pose_topic", value=POSE), Parameter("button_topic", value=JOY),
         Parameter("force_topic", value=FORCE), Parameter("frame_id", value="")]))
     ros.spin_until(lambda: device.done.is_set(), timeout_s=30.0, what="the device's script")
     kinds = [codecs.touch_from_msg(m).kind for m in touches.messages]
     assert "begin" in kinds and "pin" in kinds and "unpin" in kinds and "end" in kinds
+    # The free tool is a probe of the tool's radius, centred on the tool; the grab ends it.
+    commands = [c for m in markers.messages for c in probes.probes_from_msg(m)]
+    assert {c.probe_id for c in commands} == {"haptic0/0"}
+    adds = [c for c in commands if c.kind == PROBE_ADD]
+    assert len(adds) > 20 and all(c.radius == haptic.params.tool_radius for c in adds)  # (one busy executor)
+    assert any(c.kind == PROBE_DELETE for c in commands)
+    # Pressing 2 mm in (and sliding), the probe pushes into the tissue; the device is never pulled
+    # in before the grab (at 2.5 s). (That it is pushed out: the test below and bench/haptics.py; one
+    # busy executor here takes a few dozen of the 1 kHz wrenches a second, whichever it reaches.)
+    pressed = [probes.probe_force_from_msg(m)[1] for m in probe_forces.messages]
+    assert min(float(f @ device.normal) for f in pressed) < -1e-3
+    start = device.loop_starts[0]
+    before_grab = np.array([f for t, f in device.received if t < start + 2.5]).reshape(-1, 3)
+    assert float((before_grab @ device.normal).min(initial=0.0)) > -1e-6
     stamps = np.array([t for t, _ in device.received])
     forces = np.array([f for _, f in device.received])
     norms = np.linalg.norm(forces, axis=1)
@@ -240,3 +261,27 @@ def test_the_pose_to_force_latency_is_measured_and_reported(ros):
     assert 0.0 < p50 <= p99 < 1000.0  # a pose is rendered after it is stamped, and soon
     # at most one sample per pose: the first tick after it (two poses within one tick: the later)
     assert 0 < len(haptic._latency_ms) <= 20
+
+
+def test_the_tools_probe_force_is_rendered_and_other_probes_are_not(ros):
+    haptic = _haptic(ros, **{"device.sim_timeout_s": 5.0})  # no time-out while the test spins
+    force_pub = ros.node.create_publisher(WrenchStamped, names.probe_force_topic(), qos.PROBE_FORCE)
+    seen = subscribe(ros, WrenchStamped, names.probe_force_topic(), qos.PROBE_FORCE)
+    with haptic._lock:  # a model, and the free tool above a surface: its probe begins
+        haptic._model_version = 1
+        haptic.renderer.on_model_version(1)
+        haptic.touch.update(np.array([0.0, 0.0, 0.01]), (False, False),
+                            Surface(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]])), 0.0)
+        haptic._changed_touch()
+    assert haptic.touch.mode == "contact" and haptic.touch.active == "haptic0/0"
+    ros.spin_until(lambda: force_pub.get_subscription_count() >= 2, what="the probe-force subscriptions")
+    force_pub.publish(probes.probe_force_to_msg("haptic0/0", [0.0, 0.0, -0.5]))  # the heart pushed down
+    ros.spin_until(lambda: haptic.renderer.target(time.monotonic())[2] > 0.4, what="the probe's force rendered")
+    np.testing.assert_allclose(haptic.renderer.target(time.monotonic()), [0.0, 0.0, 0.5])  # the tool is pushed up
+    force_pub.publish(probes.probe_force_to_msg("someone/0", [0.0, 0.0, -2.0]))  # another probe's
+    ros.spin_until(lambda: len(seen) == 2, what="the other probe's force")
+    ros.spin_for(0.1)
+    np.testing.assert_allclose(haptic.renderer.target(time.monotonic()), [0.0, 0.0, 0.5])
+    force_pub.publish(probes.probe_force_to_msg("haptic0/0", [0.0, 0.0, 0.0]))  # the probe left the surface
+    ros.spin_until(lambda: not haptic.renderer.target(time.monotonic()).any(), what="zero once it touches nothing")
+    assert haptic.renderer.reason == "the probe touches nothing"

@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from msgs_py.values import BEGIN, END, MOVE, PIN, UNPIN
-from touch_bridge.haptics import DeviceParams, ForceRenderer, SpaceMouse, Surface, ToolTouch, params_from_mapping
+from msgs_py.values import BEGIN, END, MOVE, PIN, PROBE_ADD, PROBE_DELETE, UNPIN
+from touch_bridge.haptics import (PROBE_LIFETIME_S, DeviceParams, ForceRenderer, SpaceMouse, Surface, ToolTouch,
+                                  params_from_mapping)
 
 PERIOD = 1e-3
 
@@ -118,8 +119,10 @@ def test_grab_begins_at_the_nearest_surface_point_and_follows_the_tool():
     events = touch.update(tool, (True, False), surface, 0.01)
     assert [e.kind for e in events] == [BEGIN, MOVE]
     np.testing.assert_allclose(events[0].point, [2e-3, -1e-3, 0.0])
+    np.testing.assert_allclose(events[1].point, events[0].point)  # no jump to the tool: it keeps its offset
     moved = touch.update(tool + [0, 0, 1e-3], None, surface, 0.02)
     assert [e.kind for e in moved] == [MOVE] and moved[0].touch_id == "haptic0"
+    np.testing.assert_allclose(moved[0].point, [2e-3, -1e-3, 1e-3])  # moves with the tool
     assert touch.update(tool, None, surface, 0.021) == []  # moves are rate-limited (120 Hz)
     assert [e.kind for e in touch.update(tool, (False, False), surface, 0.03)] == [END]
 
@@ -138,14 +141,80 @@ def test_pin_button_pins_the_grabbed_touch_then_unpins_it():
     assert [e.kind for e in touch.update(tool, (False, True), surface, 0.4)] == [UNPIN]
 
 
-def test_contact_pushes_where_the_tool_enters_and_ends_when_it_leaves():
+def test_the_free_tool_is_a_probe_of_its_radius_that_a_grab_replaces():
+    touch = ToolTouch(DeviceParams(tool_radius=2.5e-3))
+    surface = plane_surface()
+    tool = np.array([0.0, 0.0, 4e-3])
+    assert touch.update(tool, (False, False), None, 0.0) == []  # no model yet: nothing begins
+    begin = touch.update(tool, (False, False), surface, 0.001)
+    assert [(c.kind, c.probe_id) for c in begin] == [(PROBE_ADD, "haptic0/0")] and touch.mode == "contact"
+    assert begin[0].radius == 2.5e-3 and begin[0].length == 0.0 and begin[0].lifetime_s == PROBE_LIFETIME_S
+    np.testing.assert_array_equal(begin[0].centre, tool)
+    # The tool presses through the plane: the probe follows it (moves as ADDs, at most 120 Hz),
+    # and nothing ends when it is inside, nor when it comes out: a probe is no touch that enters.
+    deeper = tool - [0.0, 0.0, 6e-3]
+    assert touch.update(deeper, None, surface, 0.002) == []
+    moved = touch.update(deeper, None, surface, 0.011)
+    assert [c.kind for c in moved] == [PROBE_ADD]
+    np.testing.assert_array_equal(moved[0].centre, deeper)
+    assert [c.kind for c in touch.update(tool, None, surface, 0.02)] == [PROBE_ADD]
+    # A grab ends the probe and begins a touch at the nearest surface point; its release brings the probe back.
+    grab = touch.update(tool, (True, False), surface, 0.03)
+    assert [e.kind for e in grab] == [PROBE_DELETE, BEGIN, MOVE] and touch.mode == "grab"
+    assert grab[0].probe_id == "haptic0/0" and grab[1].touch_id == "haptic0"
+    again = touch.update(tool, (False, False), surface, 0.04)
+    assert [e.kind for e in again] == [END, PROBE_ADD] and touch.mode == "contact"
+    assert [e.kind for e in touch.release()] == [PROBE_DELETE] and touch.mode is None
+    # A new model: a grab lets go, a probe stays (the sim begins it again).
+    touch.update(tool, None, surface, 0.05)
+    assert touch.let_go() == [] and touch.mode == "contact"
+
+
+def test_the_probe_begins_only_once_the_tools_ball_is_clear_of_the_surface():
+    touch = ToolTouch(DeviceParams(tool_radius=2.5e-3))
+    surface = plane_surface()
+    for z in (-1e-3, 0.0, 1e-3, 2.4e-3):  # inside, on it, and a vertex within the ball
+        assert touch.update(np.array([0.3e-3, 0.0, z]), (False, False), surface, z) == [], z
+    assert touch.mode is None
+    begin = touch.update(np.array([0.3e-3, 0.0, 2.6e-3]), None, surface, 0.01)
+    assert [c.kind for c in begin] == [PROBE_ADD] and touch.mode == "contact"
+
+
+def test_without_contact_the_free_tool_does_nothing():
+    touch = ToolTouch(DeviceParams(contact=False))
+    assert touch.update(np.array([0.0, 0.0, -1e-3]), (False, False), plane_surface(), 0.0) == []
+    assert touch.mode is None
+
+
+def test_a_pin_press_while_probing_unpins_the_newest_pin():
     touch = ToolTouch(DeviceParams())
     surface = plane_surface()
-    assert touch.update(np.array([0.0, 0.0, 1e-3]), (False, False), surface, 0.0) == []
-    events = touch.update(np.array([0.0, 0.0, -1e-3]), None, surface, 0.01)
-    assert [e.kind for e in events] == [BEGIN, MOVE] and touch.mode == "contact"
-    assert [e.kind for e in touch.update(np.array([0.0, 0.0, -2e-3]), None, surface, 0.02)] == [MOVE]
-    assert [e.kind for e in touch.update(np.array([0.0, 0.0, 0.5e-3]), None, surface, 0.03)] == [END]
+    tool = np.array([0.0, 0.0, 4e-3])  # the 3 mm ball clear of the plane
+    touch.update(tool, (True, False), surface, 0.0)
+    assert [e.kind for e in touch.update(tool, (True, True), surface, 0.1) if e.kind != MOVE] == [PIN, END]
+    touch.update(tool, (False, False), surface, 0.2)
+    assert touch.mode == "contact"
+    assert [e.kind for e in touch.update(tool, (False, True), surface, 0.3) if e.kind != PROBE_ADD] == [UNPIN]
+    assert touch.mode == "contact"  # the probe goes on
+
+
+def test_a_probe_force_never_pulls_the_tool_onto_the_surface():
+    """Pressing down (the heart is pushed -z): the tool rises between frames beyond where the
+    local model's force would cross zero; a probe then feels nothing, a grab would feel a pull."""
+    for push_only, expected in ((True, 0.0), (False, -0.08)):
+        renderer = ForceRenderer(DeviceParams(force_on_start=True), now=0.0)
+        renderer.on_model_version(7)
+        renderer.touch_changed("haptic0/0", push_only=push_only)
+        renderer.on_tool(np.array([0.0, 0.0, -1e-3]))
+        renderer.on_sim_force(np.array([0.0, 0.0, -0.2]), 7, 0.0)
+        renderer.on_tool(np.array([0.0, 0.0, -2e-3]))
+        renderer.on_sim_force(np.array([0.0, 0.0, -0.4]), 7, 0.016)  # secant: 200 N/m, smoothed to 60
+        assert -renderer.target(0.017)[2] == pytest.approx(-0.4)  # the device is pushed up
+        renderer.on_tool(np.array([0.0, 0.0, 6e-3]))  # 8 mm up before the next frame: 0.4 N - 60 N/m * 8 mm < 0
+        assert renderer.target(0.018)[2] == pytest.approx(expected, abs=1e-9)
+        assert (renderer.reason == "the probe touches nothing") is push_only
+    renderer.on_sim_force(np.zeros(3), 7, 0.033)  # a frame without contact
+    assert renderer.target(0.034).tolist() == [0.0, 0.0, 0.0]
 
 
 def test_space_mouse_moves_in_the_camera_frame():
@@ -166,6 +235,8 @@ def test_space_mouse_moves_in_the_camera_frame():
     ({"scale": float("nan")}, "device.scale"),
     ({"offset": [0.0, 1.0]}, "device.offset"),
     ({"touch_id": ""}, "device.touch_id"),
+    ({"tool_radius": 0.0}, "device.tool_radius"),
+    ({"tool_radius": float("inf")}, "device.tool_radius"),
     ({"bogus": 1}, "unknown device parameter"),
 ])
 def test_bad_device_parameters_are_refused(values, message):

@@ -24,7 +24,7 @@ def _wire(msg):
 def _capsule(rng) -> ProbeCommand:
     axis = rng.normal(size=3)
     return ProbeCommand(PROBE_ADD, "tool", 7, centre=rng.normal(size=3) * 0.05, axis=axis / np.linalg.norm(axis),
-                        radius=0.0025, length=0.04, friction=0.3)
+                        radius=0.0025, length=0.04, friction=0.3, lifetime_s=0.5)
 
 
 def test_sphere_and_capsule_round_trip_through_serialization():
@@ -41,7 +41,7 @@ def test_sphere_and_capsule_round_trip_through_serialization():
         assert got.probe_id == "tool/7" and got.shape == pytest.approx(given.shape, rel=1e-15)
         np.testing.assert_allclose(got.centre, given.centre, atol=1e-15)
         np.testing.assert_allclose(got.axis, given.axis, atol=1e-15)
-        assert got.frame_id == names.DEFAULT_FRAME_ID
+        assert got.frame_id == names.DEFAULT_FRAME_ID and got.lifetime_s == 0.5
     assert back[-2].probe_id == "tool/7" and back[-1].ns == ""
 
 
@@ -78,7 +78,7 @@ def _sphere(**changes) -> Marker:
     for name, value in changes.items():
         target, field = (marker, name) if "." not in name else (
             {"position": marker.pose.position, "orientation": marker.pose.orientation,
-             "scale": marker.scale}[name.split(".")[0]], name.split(".")[1])
+             "scale": marker.scale, "lifetime": marker.lifetime}[name.split(".")[0]], name.split(".")[1])
         setattr(target, field, value)
     return marker
 
@@ -101,6 +101,7 @@ NAN, INF = float("nan"), float("inf")
     ({"type": Marker.ARROW}, ValueError, "is not SPHERE"),
     ({"action": 1}, ValueError, "action 1 is not ADD"),
     ({"ns": "x" * 300}, ValueError, "longer than"),
+    ({"lifetime.sec": -1}, ValueError, "lifetime must be >= 0"),
 ])
 def test_a_malformed_sphere_marker_raises(changes, error, message):
     with pytest.raises(error, match=message):
@@ -134,6 +135,7 @@ def test_a_bad_marker_in_an_array_is_named_by_its_index():
     (ProbeCommand(PROBE_ADD, "p", 0, centre=np.zeros(3), radius=0.001, axis=np.zeros(3)), "axis is zero"),
     (ProbeCommand(PROBE_ADD, "p", 0, centre=[0.0, NAN, 0.0], radius=0.001), "centre contains NaN"),
     (ProbeCommand(PROBE_ADD, "p", 0, centre=None, radius=0.001), "centre must be 3 numbers"),
+    (ProbeCommand(PROBE_ADD, "p", 0, centre=np.zeros(3), radius=0.001, lifetime_s=-1.0), "lifetime must be >= 0"),
     (ProbeCommand("poke", "p", 0), "kind must be one of"),
     (ProbeCommand(PROBE_DELETE, "p", 2**31), "int32"),
 ])

@@ -71,7 +71,8 @@ class ProbeWire:
                 if name == probe and until(force):
                     return (force,)
             return None
-        return self.ros.spin_until(ready, what=what)[0]
+        # 30 s: the first probe of a process loads (or compiles) the contact kernels.
+        return self.ros.spin_until(ready, timeout_s=30.0, what=what)[0]
 
     def calls(self):
         return [call for msg in self.applied.messages for call in json.loads(msg.data)["calls"]]
@@ -165,6 +166,20 @@ def test_delete_all_ends_the_probes_of_its_namespace(ros):
     assert list(node.session.probes.probes) == ["b/0"]
     wire.publish(ProbeCommand(PROBE_DELETE_ALL, "", 0))
     ros.spin_until(lambda: node.stats()["probes"] == 0, what="every probe to end")
+
+
+def test_a_probe_whose_lifetime_passes_without_a_new_marker_ends(ros):
+    node, wire, _ = start(ros)
+    wire.publish(wire.sphere("once", 0, lifetime_s=0.3), wire.sphere("static", 0, offset=HOVER + 5e-3))
+    ros.spin_until(lambda: node.stats()["probes"] == 2, what="two probes")
+    # A streamed one (a device re-sending its pose) stays while its markers keep coming.
+    for _ in range(8):
+        wire.publish(wire.sphere("streamed", 0, offset=HOVER + 10e-3, lifetime_s=0.3))
+        ros.spin_for(0.1)
+    stats = node.stats()
+    assert stats["probes_expired"] == 1 and set(node.session.probes.probes) == {"static/0", "streamed/0"}
+    ros.spin_until(lambda: node.stats()["probes_expired"] == 2, what="the streamed one to end once it stops")
+    assert list(node.session.probes.probes) == ["static/0"]  # lifetime 0: until deleted
 
 
 # --------------------------------------------------------------------------- bad input

@@ -21,6 +21,11 @@ begins it; of one it holds with the same ``(radius, length, friction)`` moves it
 another size or μ ends it and begins it again (a probe keeps its shape from its begin on).
 So a handler and the step can never disagree about whether an ADD begins or moves.
 
+An ADD with a ``lifetime`` (``ProbeCommand.lifetime_s`` > 0) ends its probe that long after
+it arrived unless another ADD of it comes first (what RViz does with such a marker): a device
+that streams its pose gives one, so that its probe does not stay pressing after the device
+died (no other ADD of it comes).  Without one a probe stays until it is deleted.
+
 A new model version (a cut) keeps the probes: each is begun again on the new simulation at
 its commanded pose (a probe is a rigid body in the world, not a grip on material; the new
 surface is pushed from wherever it lies, and a probe that begins inside it grows to its
@@ -32,6 +37,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from typing import Any
@@ -50,6 +56,12 @@ def _floats(vector: np.ndarray) -> list[float]:
     return [float(v) for v in vector]
 
 
+def _split(probe: str) -> tuple[str, int]:
+    """``(ns, marker id)`` of a probe id (``values.probe_id``'s inverse)."""
+    ns, _, marker_id = probe.rpartition("/")
+    return ns, int(marker_id)
+
+
 class ProbeSession:
     """Admission and queue of probe commands, and the step's probes (see the module docstring).
 
@@ -64,24 +76,30 @@ class ProbeSession:
     report : callable(kind, detail)
         Gets every refused command.
     log : logging.Logger-like, optional
+    clock : callable() -> float
+        Monotonic seconds (lifetimes).
     """
 
     def __init__(self, *, frame_id: str = DEFAULT_FRAME_ID, queue_size: int = 256, max_probes: int = MAX_PROBES,
-                 report: Callable[[str, str], Any], log: Any = None) -> None:
+                 report: Callable[[str, str], Any], log: Any = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.frame_id = frame_id
         self.queue_size = queue_size
         self.max_probes = max_probes
         self._report = report
+        self._clock = clock
         self._log = log if log is not None else logging.getLogger("dual_model_sim.probe_session")
         # -- the handlers' side
         self._lock = threading.Lock()
         self._admitted: set[str] = set()   # probes begun and not ended, as the handlers see them
         self._queue: deque[ProbeCommand] = deque()
+        self._expires: dict[str, float] = {}  # probe id -> clock time its lifetime ends
         # -- the step's side: probe id -> the command its simulation's probe was begun or moved with
         self._probes: dict[str, ProbeCommand] = {}
         #: Probes kept and dropped by the last new simulation.
         self.report_on_swap: dict[str, list[str]] = {"kept": [], "dropped": []}
         self._rejected = 0
+        self._expired = 0
 
     # ------------------------------------------------------------------ handlers (any thread)
 
@@ -100,9 +118,9 @@ class ProbeSession:
             if len(self._queue) + len(ending) > self.queue_size:
                 return "probe_queue_full", f"{self.queue_size} probe commands already wait for the next step"
             for name in ending:
-                ns, _, marker_id = name.rpartition("/")
-                self._queue.append(ProbeCommand(PROBE_DELETE, ns, int(marker_id)))
+                self._queue.append(ProbeCommand(PROBE_DELETE, *_split(name)))
                 self._admitted.discard(name)
+                self._expires.pop(name, None)
             return None
         if command.kind == PROBE_DELETE:
             if probe not in self._admitted:
@@ -119,6 +137,7 @@ class ProbeSession:
                 if self._queue[index].probe_id == probe:
                     if self._queue[index].kind == PROBE_ADD:  # only the newest pose matters
                         self._queue[index] = command
+                        self._heard(command)
                         return None
                     break
         if len(self._queue) >= self.queue_size:
@@ -128,13 +147,22 @@ class ProbeSession:
         else:
             self._admitted.discard(probe)
         self._queue.append(command)
+        self._heard(command)
         return None
+
+    def _heard(self, command: ProbeCommand) -> None:
+        """Start the lifetime of an admitted ADD again (lock held)."""
+        if command.kind == PROBE_ADD and command.lifetime_s > 0.0:
+            self._expires[command.probe_id] = self._clock() + command.lifetime_s
+        else:
+            self._expires.pop(command.probe_id, None)
 
     def request_reset(self) -> None:
         """The reset ends every probe: forget the admitted ones and the commands waiting."""
         with self._lock:
             self._admitted.clear()
             self._queue.clear()
+            self._expires.clear()
 
     # ------------------------------------------------------------------ the step (owns the probes)
 
@@ -145,14 +173,27 @@ class ProbeSession:
         again); ``reset``: the step reset ``sim`` (which ended its probes).
         """
         with self._lock:
-            commands = list(self._queue)
+            expired = self._expire(self._clock())
+            commands = list(self._queue) + expired
             self._queue.clear()
+        for command in expired:
+            self._log.warning(f"probe {command.probe_id!r}: its lifetime passed without a new marker "
+                              f"(its publisher is gone?), ended")
         if reset:
             self._probes.clear()
         elif new_simulation and self._probes:
             self._carry_over(sim, calls)
         for command in commands:
             self._apply(sim, calls, command)
+
+    def _expire(self, now: float) -> list[ProbeCommand]:
+        """A DELETE of each probe whose lifetime passed (lock held)."""
+        ended = [probe for probe, end in self._expires.items() if now >= end]
+        for probe in ended:
+            del self._expires[probe]
+            self._admitted.discard(probe)
+        self._expired += len(ended)
+        return [ProbeCommand(PROBE_DELETE, *_split(probe)) for probe in ended]
 
     def _apply(self, sim: Any, calls: list[list[Any]], command: ProbeCommand) -> None:
         probe = command.probe_id
@@ -202,6 +243,7 @@ class ProbeSession:
         with self._lock:
             if not any(c.probe_id == probe for c in self._queue):
                 self._admitted.discard(probe)
+                self._expires.pop(probe, None)
         self._report("probe_rejected", f"{what} of probe {probe!r}: {error}")
 
     def _carry_over(self, sim: Any, calls: list[list[Any]]) -> None:
@@ -226,6 +268,6 @@ class ProbeSession:
         with self._lock:
             depth, admitted = len(self._queue), len(self._admitted)
         return {"probes": len(self._probes), "probes_admitted": admitted, "probe_queue_depth": depth,
-                "probes_rejected_by_solver": self._rejected,
+                "probes_rejected_by_solver": self._rejected, "probes_expired": self._expired,
                 "probes_kept_on_last_swap": len(self.report_on_swap["kept"]),
                 "probes_dropped_on_last_swap": len(self.report_on_swap["dropped"])}

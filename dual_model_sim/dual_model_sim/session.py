@@ -336,7 +336,8 @@ class SimSession:
             lambda kind, detail: self._log.warning(f"ignored bad input [{kind}]: {detail}"))
         self._clock = clock
         #: The probes (``/probes``): admitted by the handlers, applied by :meth:`step`.
-        self.probes = ProbeSession(frame_id=frame_id, queue_size=queue_size, report=self._report, log=self._log)
+        self.probes = ProbeSession(frame_id=frame_id, queue_size=queue_size, report=self._report, log=self._log,
+                                   clock=clock)
 
         # -- shared between the handlers (any thread), the preparer and the step
         self._lock = threading.Lock()

@@ -15,6 +15,9 @@ publisher's markers show in RViz as they are:
   that diameter swept from the tip along +Z for ``scale.z`` (RViz draws the shaft without the
   round ends).
 - **Friction** is ``text``: ``""`` (frictionless) or ``"mu=<μ>"`` with μ >= 0 (Coulomb).
+- **lifetime** (>= 0) ends the probe that long after its last ADD arrived, as RViz lets such a
+  marker go (0: it stays until deleted): a device that streams its pose sets one, so its
+  probe does not stay pressing after the device died.
 - **action** ``ADD`` (= ``MODIFY``) begins the probe or moves it (a changed size or μ begins
   it again), ``DELETE`` ends it (only ``ns`` and ``id`` are read), ``DELETEALL`` ends every
   probe of ``ns`` (``""``: every probe), as RViz does with markers.
@@ -144,6 +147,7 @@ def checked(command: ProbeCommand) -> ProbeCommand:
     radius = _size(command.radius, f"probe {name!r}: radius", positive=True)
     length = _size(command.length, f"probe {name!r}: length", positive=False)
     friction = _size(command.friction, f"probe {name!r}: friction", positive=False)
+    lifetime = _size(command.lifetime_s, f"probe {name!r}: lifetime", positive=False)
     axis = np.array([0.0, 0.0, 1.0]) if command.axis is None else \
         _finite_vector(command.axis, f"probe {name!r}: axis")
     largest = float(np.max(np.abs(axis)))
@@ -152,7 +156,7 @@ def checked(command: ProbeCommand) -> ProbeCommand:
     axis = axis / largest
     return ProbeCommand(PROBE_ADD, command.ns, int(command.marker_id), centre=centre,
                         axis=axis / np.linalg.norm(axis), radius=radius, length=length, friction=friction,
-                        stamp=command.stamp, frame_id=command.frame_id)
+                        lifetime_s=lifetime, stamp=command.stamp, frame_id=command.frame_id)
 
 
 def _friction_from_text(text: str, name: str) -> float:
@@ -203,6 +207,8 @@ def probe_to_marker(command: ProbeCommand) -> Marker:
     marker.color = ColorRGBA(r=PROBE_COLOUR[0], g=PROBE_COLOUR[1], b=PROBE_COLOUR[2], a=PROBE_COLOUR[3])
     if command.friction > 0.0:
         marker.text = f"{FRICTION_KEY}{command.friction!r}"
+    nanoseconds = round(command.lifetime_s * 1e9)
+    marker.lifetime.sec, marker.lifetime.nanosec = nanoseconds // 10**9, nanoseconds % 10**9
     return marker
 
 
@@ -236,18 +242,23 @@ def probe_from_marker(marker: Marker) -> ProbeCommand:
     q = _unit_quaternion((o.x, o.y, o.z, o.w), f"probe {name!r}")
     diameter = _size(scale[0], f"probe {name!r}: diameter (scale.x)", positive=True)
     friction = _friction_from_text(marker.text, name)
+    lifetime = marker.lifetime.sec + marker.lifetime.nanosec * 1e-9
+    if lifetime < 0.0:
+        raise ValueError(f"probe {name!r}: lifetime must be >= 0, got {lifetime:g} s")
     if marker.type == Marker.SPHERE:
         if not (_same(scale[1], diameter) and _same(scale[2], diameter)):
             raise ValueError(f"probe {name!r}: a SPHERE's scale must be (d, d, d), got {scale.tolist()}")
         return ProbeCommand(PROBE_ADD, marker.ns, marker.id, centre=middle, axis=np.array([0.0, 0.0, 1.0]),
-                            radius=diameter / 2.0, friction=friction, stamp=stamp, frame_id=frame_id)
+                            radius=diameter / 2.0, friction=friction, lifetime_s=lifetime, stamp=stamp,
+                            frame_id=frame_id)
     if not _same(scale[1], diameter):
         raise ValueError(f"probe {name!r}: a CYLINDER's scale.x and scale.y are its diameter and must agree, "
                          f"got {scale[0]:g} and {scale[1]:g}")
     length = _size(scale[2], f"probe {name!r}: shaft length (scale.z)", positive=True)
     axis = _z_axis(q)
     return ProbeCommand(PROBE_ADD, marker.ns, marker.id, centre=middle - 0.5 * length * axis, axis=axis,
-                        radius=diameter / 2.0, length=length, friction=friction, stamp=stamp, frame_id=frame_id)
+                        radius=diameter / 2.0, length=length, friction=friction, lifetime_s=lifetime,
+                        stamp=stamp, frame_id=frame_id)
 
 
 def probes_to_msg(commands: Iterable[ProbeCommand]) -> MarkerArray:

@@ -87,6 +87,9 @@ class ProbeCommand:
         ``add``: the shaft's length, metres, >= 0 (0: a sphere).
     friction : float
         ``add``: Coulomb coefficient μ >= 0 (0: frictionless).
+    lifetime_s : float
+        ``add``: the probe ends this long after its last ``add`` arrived, seconds >= 0 (the
+        marker's ``lifetime``, as RViz lets a marker go); 0: it stays until deleted.
     stamp : builtin_interfaces/Time or None
         The marker's stamp, as received.
     frame_id : str
@@ -101,6 +104,7 @@ class ProbeCommand:
     radius: float = 0.0
     length: float = 0.0
     friction: float = 0.0
+    lifetime_s: float = 0.0
     stamp: Any = None
     frame_id: str = DEFAULT_FRAME_ID
 

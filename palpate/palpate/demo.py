@@ -59,6 +59,8 @@ SAVE_EVERY = 2
 DEVICE_TOPICS = {"pose_topic": "/palpate_device/pose", "button_topic": "/palpate_device/joy",
                  "force_topic": "/palpate_device/force_command"}
 DEVICE_FRAME = "palpate_device"
+#: The simulated stylus's ball (its probe), m: the haptic node's ``device.tool_radius`` and the device's script.
+DEVICE_TOOL_RADIUS = 0.003
 #: How long a self-ending demo waits for the model rebuilt after the script's cut.
 CUT_WAIT_S = 20.0
 
@@ -80,8 +82,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--port", type=int, default=DEFAULT_PAGE_PORT,
                         help=f"touch page port (default {DEFAULT_PAGE_PORT}; a free one if taken)")
     parser.add_argument("--device", action="store_true",
-                        help="also play a simulated haptic device (touch_bridge.sim_device_node): it presses "
-                             "the heart 2 mm, grabs and pulls it, pins it, and feels the force at 1 kHz")
+                        help="also play a simulated haptic device (touch_bridge.sim_device_node): its probe "
+                             "presses the heart 2 mm and slides, then it grabs and pulls it, pins it, and feels "
+                             "the force at 1 kHz")
     parser.add_argument("--rerun-every", type=int, default=None,
                         help=f"log every n-th frame to Rerun (default 1; {SAVE_EVERY} when saving)")
     return parser
@@ -133,7 +136,8 @@ def overrides_for(args: argparse.Namespace, mode: str, save_path: str | None) ->
         bridge["rerun_save_path"] = save_path
     if args.device:
         bridge.update({f"device.{name}": value for name, value in DEVICE_TOPICS.items()})
-        bridge.update({"device.frame_id": DEVICE_FRAME, "device.force_on_start": True})
+        bridge.update({"device.frame_id": DEVICE_FRAME, "device.force_on_start": True,
+                       "device.tool_radius": DEVICE_TOOL_RADIUS})
     if args.rerun_every is not None:
         bridge["rerun_every"] = int(args.rerun_every)
     elif mode == "save":
@@ -184,9 +188,11 @@ def _start_device(save_path: str | None) -> subprocess.Popen:
     args = [sys.executable, "-m", "touch_bridge.sim_device_node", "--ros-args",
             "-p", f"pose_topic:={DEVICE_TOPICS['pose_topic']}", "-p", f"button_topic:={DEVICE_TOPICS['button_topic']}",
             "-p", f"force_topic:={DEVICE_TOPICS['force_topic']}", "-p", f"frame_id:={DEVICE_FRAME}",
-            "-p", "loops:=2"] + (["-p", f"record_path:={record}"] if record else [])
+            "-p", f"tool_radius:={DEVICE_TOOL_RADIUS!r}", "-p", "loops:=2"] + (
+                ["-p", f"record_path:={record}"] if record else [])
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")}
-    print("palpate demo: simulated haptic device: press 2 mm, grab, pull, pin (twice)", flush=True)
+    print(f"palpate demo: simulated haptic device: press 2 mm with a {DEVICE_TOOL_RADIUS * 1e3:g} mm probe, slide, "
+          "grab, pull, pin (twice)", flush=True)
     return subprocess.Popen(args, env=env)
 
 

@@ -7,8 +7,10 @@ conventions (geomagic_touch: ``pose`` out, ``force_command`` in):
   device frame), ``device.button_topic`` (``sensor_msgs/Joy``: ``buttons[0]`` held = grab,
   ``buttons[1]`` pressed = pin / unpin; with ``device.kind: spacemouse`` its axes move the
   tool too), ``/dual_model`` and ``/particle_poses`` (the deformed surface), and the sim's
-  force of the touch it drives (``/palpate_sim/touch_force/<id>``);
-- publishes ``/touch`` (the same contract as every other input), ``device.force_topic``
+  force of the touch it grabs with (``/palpate_sim/touch_force/<id>``) or of its probe
+  (``/palpate_sim/probe_force``, the one whose frame names ``<device.touch_id>/0``);
+- publishes ``/touch`` (the same contract as every other input), ``/probes`` (the free
+  tool's probe, a SPHERE of ``device.tool_radius``, ``msgs_py.probes``), ``device.force_topic``
   (``geometry_msgs/WrenchStamped``, device frame, at ``device.rate_hz`` from its own
   thread with absolute deadlines) and ``/diagnostics``;
 - serves ``~/enable_force`` (``std_srvs/SetBool``); force output starts off unless
@@ -21,6 +23,7 @@ On SIGINT / SIGTERM the last message it sends on the force topic is a zero wrenc
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from collections import deque
@@ -35,13 +38,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import Joy, PointCloud2
 from std_msgs.msg import UInt8MultiArray
 from std_srvs.srv import SetBool
-from visualization_msgs.msg import InteractiveMarkerFeedback
+from visualization_msgs.msg import InteractiveMarkerFeedback, MarkerArray
 
-from msgs_py import codecs, diagnostics, names, qos
+from msgs_py import codecs, diagnostics, names, probes, qos
 from msgs_py.diagnostics import BadInputLog, Level
 from msgs_py.node_params import parameter_descriptor
 from msgs_py.process import spin_node
-from msgs_py.values import BEGIN
+from msgs_py.values import BEGIN, ProbeCommand, TouchEvent
 
 from .haptics import DeviceParams, ForceRenderer, SpaceMouse, Surface, ToolTouch, params_from_mapping
 from .skin import make_skinner
@@ -70,7 +73,10 @@ PARAMETERS: dict[str, tuple[Any, int, str]] = {
     "device.max_stiffness": (400.0, _DOUBLE, "cap of the local model's stiffness [N/m]"),
     "device.sim_timeout_s": (0.1, _DOUBLE, "no sim force for this long: force to zero [s]"),
     "device.force_on_start": (False, _BOOL, "render force from the start (else call ~/enable_force)"),
-    "device.contact": (True, _BOOL, "the surface pushes back where the tool enters it"),
+    "device.contact": (True, _BOOL, "the free tool is a probe (a sphere of device.tool_radius on the tool point): "
+                       "it presses the surface, slides on it and leaves it without pulling"),
+    "device.tool_radius": (0.003, _DOUBLE, "radius of the tool's probe [m]: at least the surface's edge length, "
+                           "so that it cannot slip between vertices (the phantom at 2 100 particles: 3.2 mm mean)"),
     "device.speed": (0.05, _DOUBLE, "spacemouse: tool speed at full deflection [m/s]"),
 }
 
@@ -109,6 +115,7 @@ class HapticNode(Node):
         self._pending_pose: tuple | None = None  # (tool, stamp ns, monotonic) for the force loop
         self._latency_ms: deque[float] = deque(maxlen=2000)
         self._touch_pub = self.create_publisher(InteractiveMarkerFeedback, names.TOUCH, qos.TOUCH)
+        self._probe_pub = self.create_publisher(MarkerArray, names.PROBES, qos.PROBES)
         self._diag_pub = self.create_publisher(DiagnosticArray, names.DIAGNOSTICS, qos.DIAGNOSTICS)
         self.create_subscription(UInt8MultiArray, names.DUAL_MODEL, self._on_model, qos.MODEL)
         self.create_subscription(PointCloud2, names.PARTICLE_POSES, self._on_poses, qos.POSES_SUBSCRIBER)
@@ -123,6 +130,7 @@ class HapticNode(Node):
             self.create_subscription(Joy, value["device.button_topic"], self._on_joy, 100)
         self.create_subscription(WrenchStamped, names.touch_force_topic(self.params.touch_id),
                                  lambda msg: self._on_sim_force(msg, self.params.touch_id), 10)
+        self.create_subscription(WrenchStamped, names.probe_force_topic(), self._on_probe_force, qos.PROBE_FORCE)
         self.create_service(SetBool, "~/enable_force", self._handle_enable_force)
         self._force_pub = None
         if value["device.force_topic"]:
@@ -232,11 +240,24 @@ class HapticNode(Node):
             before = self.touch.active
             events = self.touch.update(tool, buttons, self._surface, now)
             if self.touch.active != before:
-                self.renderer.touch_changed(self.touch.active)
-                self._follow_force(self.touch.active)
+                self._changed_touch()
+        self._publish_events(events)
+
+    def _changed_touch(self) -> None:
+        """The tool drives another touch or probe (lock held): follow its force."""
+        probing = self.touch.mode == "contact"
+        self.renderer.touch_changed(self.touch.active, push_only=probing)
+        self._follow_force(None if probing else self.touch.active)
+
+    def _publish_events(self, events: list[TouchEvent | ProbeCommand]) -> None:
+        stamp = self.get_clock().now().to_msg()
+        commands = [dataclasses.replace(e, stamp=stamp) for e in events if isinstance(e, ProbeCommand)]
         for event in events:
-            self._touch_pub.publish(codecs.touch_to_msg(event, model_version=self._model_version
-                                                        if event.kind == BEGIN else None))
+            if isinstance(event, TouchEvent):
+                self._touch_pub.publish(codecs.touch_to_msg(event, model_version=self._model_version
+                                                            if event.kind == BEGIN else None))
+        if commands:
+            self._probe_pub.publish(probes.probes_to_msg(commands))
 
     def _follow_force(self, touch_id: str | None) -> None:
         """Listen to the sim's force of ``touch_id``: the device's first id is subscribed from
@@ -259,6 +280,17 @@ class HapticNode(Node):
             if self._model_version is not None:
                 self.renderer.on_sim_force(force, self._model_version, time.monotonic())
 
+    def _on_probe_force(self, msg: WrenchStamped) -> None:
+        try:
+            probe, force = probes.probe_force_from_msg(msg)
+        except ValueError as error:
+            return self._refuse("bad_sim_force", str(error))
+        with self._lock:
+            if self.touch.mode != "contact" or probe != self.touch.active:
+                return  # another probe's force (one topic carries them all), or the tool grabs
+            if self._model_version is not None:
+                self.renderer.on_sim_force(force, self._model_version, time.monotonic())
+
     def _on_model(self, msg: UInt8MultiArray) -> None:
         announced = codecs.model_version_from_msg(msg)
         if announced is not None:
@@ -274,15 +306,14 @@ class HapticNode(Node):
         self._let_go(model.version)
 
     def _let_go(self, version: int) -> None:
-        """A new model version: the tool lets go of its touch and the force goes to zero."""
+        """A new model version: the tool lets go of a grab, a probe stays (the sim begins it
+        again on the new model); the force goes to zero until the new model's first frame."""
         with self._lock:
             self.renderer.on_model_version(version)
-            events = self.touch.release()
+            events = self.touch.let_go()
             if events:
-                self.renderer.touch_changed(None)
-                self._follow_force(None)
-        for event in events:
-            self._touch_pub.publish(codecs.touch_to_msg(event))
+                self._changed_touch()
+        self._publish_events(events)
 
     def _on_poses(self, msg: PointCloud2) -> None:
         if self._skinner is None:
@@ -294,7 +325,8 @@ class HapticNode(Node):
         if frame.model_version != self._model_version:
             return
         vertices, normals = self._skinner.skin(frame.positions, frame.orientations)
-        # The tree only when the tool is free: a tool that drives a touch does not search.
+        # The tree only when the tool is free (its probe waits to be clear of the surface): a tool
+        # that drives a touch or its probe does not search (a grab begun while probing builds it once).
         surface = Surface(vertices, normals, indexed=self.touch.mode is None)
         with self._lock:
             self._surface = surface
@@ -360,6 +392,9 @@ class HapticNode(Node):
 
     def destroy_node(self) -> None:
         self.stop_force()
+        with self._lock:
+            events = self.touch.release()  # the probe (or grab) ends with the node
+        self._publish_events(events)
         super().destroy_node()
 
 

@@ -3,12 +3,15 @@
 ROS-free.  Three parts, each driven by the device node with plain numbers:
 
 - :class:`ToolTouch` turns the tool point (model frame) and the device's buttons into
-  touch events on the contract (``/touch``): **grab** while ``buttons[0]`` is held (a touch
-  begins at the surface point nearest the tool and follows the tool), **pin / unpin** on a
-  press of ``buttons[1]``, and **contact**: when the tool enters the deformed surface
-  without grabbing, a touch begins where it entered and follows the tool, so the surface
-  is pushed in and pushes back; it ends once the tool is back on the outer side of the
-  plane it entered through (``(tool - entry) · n_entry >= 0``).
+  touch events on the contract (``/touch``) and probe commands (``/probes``): **grab** while
+  ``buttons[0]`` is held (a touch begins at the surface point nearest the tool and moves
+  with the tool, keeping its offset from it, so nothing jumps at the grab), **pin / unpin**
+  on a press of ``buttons[1]``, and **contact**: while the tool is not grabbing it is a
+  probe, a sphere of ``tool_radius`` centred on the tool point (``dual_model_sim.contact``),
+  so it presses the deformed surface, slides along it and leaves it without pulling it
+  out.  A grab ends the probe; the probe begins (again) once the tool's ball is clear of the
+  surface (outside it, no vertex within ``tool_radius``): a probe begun in tissue a pin or
+  a grab holds would push against it.
 - :class:`ForceRenderer` renders the force the device feels at the device rate (1 kHz)
   from the sim's force for the touch (60 Hz) with a local model between frames: the last
   force plus a stiffness times the tool's displacement since that frame, the stiffness a
@@ -18,7 +21,9 @@ ROS-free.  Three parts, each driven by the device node with plain numbers:
   ``max_force_step`` N per ms; it goes to zero (at that rate, so within
   ``max_force / max_force_step`` ms, 30 ms by default) when force output is off, the
   touch ends, the sim's forces stop for ``sim_timeout_s``, the model version changes,
-  or an input is not finite.
+  or an input is not finite.  A probe only pushes: between frames its local model never
+  turns the force round (once the tool has moved out by the frame's force over the
+  stiffness the force is zero, not a pull towards the surface).
 - :class:`SpaceMouse` integrates a 6-DoF mouse's axes (``sensor_msgs/Joy`` as the spacenav
   driver publishes them: axes 0–2 translation x right, y forward, z up; 3–5 rotation,
   unused) into a tool point moving in the camera's frame: right = camera x, up = camera
@@ -32,9 +37,15 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from msgs_py.values import BEGIN, END, MOVE, PIN, UNPIN, TouchEvent
+from msgs_py import values
+from msgs_py.values import BEGIN, END, MOVE, PIN, PROBE_ADD, PROBE_DELETE, UNPIN, ProbeCommand, TouchEvent
 
-__all__ = ["DeviceParams", "ForceRenderer", "SpaceMouse", "Surface", "ToolTouch", "validate"]
+__all__ = ["PROBE_LIFETIME_S", "DeviceParams", "ForceRenderer", "SpaceMouse", "Surface", "ToolTouch", "validate"]
+
+#: The lifetime of the device's probe markers [s]: the sim ends the probe this long after the
+#: last one (they come at ``move_rate_hz`` while poses arrive), so a device or node that died
+#: leaves no probe pressing the heart.
+PROBE_LIFETIME_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -51,7 +62,8 @@ class DeviceParams:
     max_stiffness: float = 400.0             #: N/m, cap of the local model's stiffness
     sim_timeout_s: float = 0.1               #: no sim force for this long: force to zero
     force_on_start: bool = False
-    contact: bool = True                     #: push back where the tool enters the surface
+    contact: bool = True                     #: the free tool is a probe: it presses and slides
+    tool_radius: float = 0.003               #: m, the radius of the tool's probe
     move_rate_hz: float = 120.0              #: most touch moves sent per second
     max_input_hz: float = 5000.0             #: pose or button bursts above this are refused
 
@@ -66,7 +78,8 @@ def validate(params: DeviceParams) -> list[str]:
         problems.append(f"device.touch_id must be a non-empty string, got {params.touch_id!r}")
     for name, low, high in (("rate_hz", 1.0, 10000.0), ("max_force", 0.0, 50.0), ("max_force_step", 0.0, 10.0),
                             ("max_stiffness", 0.0, 1e5), ("sim_timeout_s", 0.0, 10.0),
-                            ("move_rate_hz", 1.0, 10000.0), ("max_input_hz", 1.0, 1e5)):
+                            ("move_rate_hz", 1.0, 10000.0), ("max_input_hz", 1.0, 1e5),
+                            ("tool_radius", 0.0, 0.05)):
         value = getattr(params, name)
         if not (isinstance(value, (int, float)) and math.isfinite(value) and low < value <= high):
             problems.append(f"device.{name} must be in ({low:g}, {high:g}], got {value!r}")
@@ -113,71 +126,87 @@ class Surface:
 
 
 class ToolTouch:
-    """Touch events from the tool point and the buttons (see the module docstring)."""
+    """Touch events and probe commands from the tool point and the buttons (see the module docstring)."""
 
     def __init__(self, params: DeviceParams) -> None:
         self.params = params
-        self.active: str | None = None          # id of the touch the tool drives now
-        self.mode: str | None = None            # "grab" or "contact"
+        self.active: str | None = None          # id of the touch or probe the tool drives now
+        self.mode: str | None = None            # "grab" (a touch) or "contact" (a probe)
         self.pins: list[str] = []               # ids this device pinned, newest last
-        self._entry: tuple[np.ndarray, np.ndarray] | None = None
         self._serial = 0
         self._buttons = (False, False)
         self._last_move = -math.inf
+        self._offset = np.zeros(3)              # a grab's target minus the tool point
+
+    @property
+    def probe_id(self) -> str:
+        """The id of the tool's probe (marker ``ns`` = ``touch_id``, ``id`` 0)."""
+        return values.probe_id(self.params.touch_id, 0)
 
     def _new_id(self) -> str:
         self._serial += 1
         return self.params.touch_id if self._serial == 1 else f"{self.params.touch_id}.{self._serial}"
 
+    def _probe(self, kind: str, tool: np.ndarray | None = None) -> ProbeCommand:
+        if kind == PROBE_DELETE:
+            return ProbeCommand(PROBE_DELETE, self.params.touch_id, 0)
+        return ProbeCommand(PROBE_ADD, self.params.touch_id, 0, centre=np.array(tool, dtype=np.float64),
+                            radius=self.params.tool_radius, lifetime_s=PROBE_LIFETIME_S)
+
     def update(self, tool: np.ndarray, buttons: tuple[bool, bool] | None, surface: Surface | None,
-               now: float) -> list[TouchEvent]:
-        """Events for the tool at ``tool`` (model frame) and, if given, the buttons' state."""
-        events: list[TouchEvent] = []
+               now: float) -> list[TouchEvent | ProbeCommand]:
+        """Events for the tool at ``tool`` (model frame) and, if given, the buttons' state
+        (``surface`` None: no model yet, nothing begins)."""
+        events: list[TouchEvent | ProbeCommand] = []
         grab, pin = self._buttons if buttons is None else buttons
         pressed_pin = pin and not self._buttons[1]
         self._buttons = (grab, pin)
-        if self.mode == "grab" and not grab:
-            events += self.release()
-        if self.mode == "contact" and (grab or not self._inside_entry(tool)):
+        if (self.mode == "grab" and not grab) or (self.mode == "contact" and (grab or not self.params.contact)):
             events += self.release()
         if self.mode is None and surface is not None:
-            point, normal, distance = surface.nearest(tool)
             if grab:
-                events += self._begin("grab", point, normal, now)
-            elif self.params.contact and distance < 0.0:
-                events += self._begin("contact", point, normal, now)
+                point, _, _ = surface.nearest(tool)
+                self.active, self.mode = self._new_id(), "grab"
+                self._offset = point - tool
+                events.append(TouchEvent(BEGIN, self.active, point.copy()))
+                self._last_move = -math.inf  # the target follows the tool at once
+            elif self.params.contact and self._clear(tool, surface):
+                self.active, self.mode = self.probe_id, "contact"
+                events.append(self._probe(PROBE_ADD, tool))  # an ADD carries its pose: no move yet
+                self._last_move = now
         if self.active is not None and now - self._last_move >= 1.0 / self.params.move_rate_hz:
-            events.append(TouchEvent(MOVE, self.active, np.array(tool, dtype=np.float64)))
+            events.append(TouchEvent(MOVE, self.active, np.asarray(tool, dtype=np.float64) + self._offset)
+                          if self.mode == "grab" else self._probe(PROBE_ADD, tool))
             self._last_move = now
         if pressed_pin:
             events += self._toggle_pin()
         return events
 
-    def _begin(self, mode: str, point: np.ndarray, normal: np.ndarray, now: float) -> list[TouchEvent]:
-        self.active, self.mode = self._new_id(), mode
-        self._entry = (point.copy(), normal.copy())
-        self._last_move = -math.inf
-        return [TouchEvent(BEGIN, self.active, point.copy())]
+    def _clear(self, tool: np.ndarray, surface: Surface) -> bool:
+        """The tool's ball is outside the surface and no vertex lies within it."""
+        vertex, _, signed = surface.nearest(tool)
+        return signed >= 0.0 and float(np.linalg.norm(tool - vertex)) >= self.params.tool_radius
 
-    def _inside_entry(self, tool: np.ndarray) -> bool:
-        point, normal = self._entry
-        return float(np.dot(tool - point, normal)) < 0.0
-
-    def _toggle_pin(self) -> list[TouchEvent]:
-        if self.active is not None:  # pin the touch where it is; the tool is free again
+    def _toggle_pin(self) -> list[TouchEvent | ProbeCommand]:
+        if self.mode == "grab":  # pin the touch where it is; the tool is free again
             touch_id, self.active, self.mode = self.active, None, None
             self.pins.append(touch_id)
             return [TouchEvent(PIN, touch_id), TouchEvent(END, touch_id)]
-        if self.pins:
+        if self.pins:  # free or probing: the newest pin lets go
             return [TouchEvent(UNPIN, self.pins.pop())]
         return []
 
-    def release(self) -> list[TouchEvent]:
-        """End the touch the tool drives (the button went up, contact lost, a fault)."""
+    def release(self) -> list[TouchEvent | ProbeCommand]:
+        """End the touch or probe the tool drives (the button went up or down, a fault, a stop)."""
         if self.active is None:
             return []
-        touch_id, self.active, self.mode, self._entry = self.active, None, None, None
-        return [TouchEvent(END, touch_id)]
+        active, mode, self.active, self.mode = self.active, self.mode, None, None
+        return [TouchEvent(END, active) if mode == "grab" else self._probe(PROBE_DELETE)]
+
+    def let_go(self) -> list[TouchEvent | ProbeCommand]:
+        """A new model version: a grab ends (its material is gone); a probe stays, the sim
+        begins it again on the new model."""
+        return self.release() if self.mode == "grab" else []
 
 
 class ForceRenderer:
@@ -196,13 +225,16 @@ class ForceRenderer:
         self._version: int | None = None
         self._tool = np.zeros(3)
         self._touching = False
+        self._push_only = False
 
     def set_enabled(self, on: bool) -> None:
         self.enabled = bool(on)
 
-    def touch_changed(self, touch_id: str | None) -> None:
-        """The tool now drives ``touch_id`` (None: no touch): forget the last touch's force."""
+    def touch_changed(self, touch_id: str | None, *, push_only: bool = False) -> None:
+        """The tool now drives ``touch_id`` (None: no touch; ``push_only``: a probe, whose
+        force never pulls): forget the last touch's force."""
         self._touching = touch_id is not None
+        self._push_only = bool(push_only)
         self._force = None
         self._stiffness = 0.0
 
@@ -240,9 +272,13 @@ class ForceRenderer:
         elif now - self._last_frame > self.params.sim_timeout_s:
             self.reason = "the sim's forces stopped"
         else:
+            force = self._force + self._stiffness * (self._tool - self._tool_at_frame)
+            if self._push_only and float(force @ self._force) <= 0.0:
+                self.reason = "the probe touches nothing"  # a frame without contact, or the tool left it since
+                return np.zeros(3)
             self.reason = ""
             # The device feels what the heart does to the touch: minus the touch's force.
-            return -(self._force + self._stiffness * (self._tool - self._tool_at_frame))
+            return -force
         return np.zeros(3)
 
     def tick(self, now: float) -> np.ndarray:

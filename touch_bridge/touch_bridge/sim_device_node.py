@@ -3,18 +3,22 @@
 For tests, the demo and anyone without hardware.  It publishes what a haptic driver
 publishes (``geometry_msgs/PoseStamped`` tool poses and ``sensor_msgs/Joy`` buttons, device
 frame) and records the ``geometry_msgs/WrenchStamped`` it receives.  The script, relative
-to a surface point ``p`` of the model with outward normal ``n`` (the vertex furthest along
-``-x`` unless ``target`` names one):
+to a surface point ``p`` of the model with outward normal ``n`` and a tangent ``t`` (the
+vertex furthest along ``-x`` unless ``target`` names one), gives where the tool's ball (its
+probe, ``tool_radius``, as the haptic node's ``device.tool_radius``) is nearest the heart:
+the tool point is ``tool_radius`` further out along ``n``.
 
 =========  ==============================================================
 0.0–0.5 s  hover 10 mm outside (``p + 10 mm n``)
-0.5–1.5 s  press 2 mm into the surface (contact: the surface pushes back)
-1.5–2.0 s  back out to 5 mm, then 1 mm outside
-2.2 s      grab (``buttons[0]`` down) and pull out to 8 mm (2.2–3.2 s)
-3.3 s      pin (``buttons[1]`` pressed): the pin holds the pulled wall
-3.6 s      let go of both buttons, move away to 20 mm
-4.4 s      press ``buttons[1]`` again: unpin
-5.0 s      end
+0.5–1.2 s  press 2 mm into the surface (the tool's probe: the surface pushes back)
+1.2–1.6 s  hold it there
+1.6–2.0 s  slide 4 mm along ``t``, still pressed (a probe slides, it does not drag)
+2.0–2.3 s  back out to 5 mm, then 1 mm outside
+2.5 s      grab (``buttons[0]`` down) and pull out to 8 mm (2.5–3.5 s)
+3.6 s      pin (``buttons[1]`` pressed): the pin holds the pulled wall
+3.9 s      let go of both buttons, move away to 20 mm
+4.7 s      press ``buttons[1]`` again: unpin
+5.3 s      end
 =========  ==============================================================
 """
 
@@ -39,24 +43,36 @@ from msgs_py.model_file import DualModel
 from msgs_py.node_params import parameter_descriptor
 from msgs_py.process import spin_node
 
+from .haptics import DeviceParams
 from .skin import make_skinner
 
 NODE_NAME = "palpate_device"
-#: (time s, offset along the normal mm, grab held, pin held)
-SCRIPT: list[tuple[float, float, bool, bool]] = [
-    (0.0, 10.0, False, False), (0.5, 10.0, False, False), (1.5, -2.0, False, False), (1.8, 5.0, False, False),
-    (2.0, 1.0, False, False), (2.2, 1.0, True, False), (3.2, 8.0, True, False), (3.3, 8.0, True, True),
-    (3.6, 8.0, False, False), (4.2, 20.0, False, False), (4.4, 20.0, False, True), (4.6, 20.0, False, False),
-    (5.0, 20.0, False, False)]
+#: (time s, offset along the normal mm, along the tangent mm, grab held, pin held)
+SCRIPT: list[tuple[float, float, float, bool, bool]] = [
+    (0.0, 10.0, 0.0, False, False), (0.5, 10.0, 0.0, False, False), (1.2, -2.0, 0.0, False, False),
+    (1.6, -2.0, 0.0, False, False), (2.0, -2.0, 4.0, False, False), (2.2, 5.0, 4.0, False, False),
+    (2.3, 1.0, 4.0, False, False), (2.5, 1.0, 4.0, True, False), (3.5, 8.0, 4.0, True, False),
+    (3.6, 8.0, 4.0, True, True), (3.9, 8.0, 4.0, False, False), (4.5, 20.0, 4.0, False, False),
+    (4.7, 20.0, 4.0, False, True), (4.9, 20.0, 4.0, False, False), (5.3, 20.0, 4.0, False, False)]
+#: The press's hold (s): the tool is still and 2 mm in (bench/haptics.py measures the surface there).
+HOLD_S = (1.2, 1.6)
 
 
-def script_at(t: float) -> tuple[float, bool, bool]:
-    """(offset along the normal in mm, grab, pin) at time ``t``: offsets linear between
-    the script's points, buttons as at the last point passed."""
+def script_at(t: float) -> tuple[float, float, bool, bool]:
+    """(offset along the normal mm, along the tangent mm, grab, pin) at time ``t``: offsets
+    linear between the script's points, buttons as at the last point passed."""
     times = [row[0] for row in SCRIPT]
-    offsets = [row[1] for row in SCRIPT]
     index = max(0, min(int(np.searchsorted(times, t, side="right")) - 1, len(SCRIPT) - 1))
-    return float(np.interp(t, times, offsets)), SCRIPT[index][2], SCRIPT[index][3]
+    normal = float(np.interp(t, times, [row[1] for row in SCRIPT]))
+    tangent = float(np.interp(t, times, [row[2] for row in SCRIPT]))
+    return normal, tangent, SCRIPT[index][3], SCRIPT[index][4]
+
+
+def tangent_of(normal: np.ndarray) -> np.ndarray:
+    """A unit vector perpendicular to the unit ``normal`` (the slide's direction)."""
+    helper = np.eye(3)[int(np.argmin(np.abs(normal)))]
+    tangent = np.cross(normal, helper)
+    return tangent / np.linalg.norm(tangent)
 
 
 def surface_target(model: DualModel, target: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -86,6 +102,8 @@ class SimulatedDevice(Node):
             "scale": (1.0, ParameterType.PARAMETER_DOUBLE, "device metres to model metres (as the adapter's)"),
             "offset": ([0.0, 0.0, 0.0], ParameterType.PARAMETER_DOUBLE_ARRAY, "model point of the device origin [m]"),
             "target": ([0.0], ParameterType.PARAMETER_DOUBLE_ARRAY, "model point to press [m]; [0.0] = automatic"),
+            "tool_radius": (DeviceParams().tool_radius, ParameterType.PARAMETER_DOUBLE,
+                            "radius of the tool's probe, as the haptic node's device.tool_radius [m]"),
             "record_path": ("", ParameterType.PARAMETER_STRING, "write the received forces as JSON here"),
             "loops": (1, ParameterType.PARAMETER_INTEGER, "times to play the script (0 = forever)"),
         }
@@ -96,13 +114,16 @@ class SimulatedDevice(Node):
         self.scale, self.offset = float(p["scale"]), np.asarray(p["offset"], dtype=np.float64)
         self.target = np.asarray(p["target"], dtype=np.float64) if len(p["target"]) == 3 else None
         self.record_path, self.loops = p["record_path"], int(p["loops"])
+        self.tool_radius = float(p["tool_radius"])
         self._pose_pub = self.create_publisher(PoseStamped, p["pose_topic"], 100)
         self._joy_pub = self.create_publisher(Joy, p["button_topic"], 100)
         self.create_subscription(WrenchStamped, p["force_topic"], self._on_force, 1000)
         self.create_subscription(UInt8MultiArray, names.DUAL_MODEL, self._on_model, qos.MODEL)
         self.received: list[tuple[float, list[float]]] = []  # (stamp s, force N) of each wrench
+        self.loop_starts: list[float] = []  # wall time each play of the script began
         self.point: np.ndarray | None = None
         self.normal: np.ndarray | None = None
+        self.tangent: np.ndarray | None = None
         self.done = threading.Event()
         self._start = time.monotonic()
         self._thread: threading.Thread | None = None
@@ -120,6 +141,7 @@ class SimulatedDevice(Node):
             return  # keep pressing the same place after a cut
         model = codecs.model_from_msg(msg)
         self.point, self.normal = surface_target(model, self.target)
+        self.tangent = tangent_of(self.normal)
         self.get_logger().info(f"pressing {np.round(self.point * 1e3, 1).tolist()} mm, normal "
                                f"{np.round(self.normal, 3).tolist()}")
         self._thread = threading.Thread(target=self._play, name="device-script", daemon=True)
@@ -134,13 +156,13 @@ class SimulatedDevice(Node):
         period, loop = 1.0 / self.rate_hz, 0
         while not self.done.is_set() and (self.loops == 0 or loop < self.loops):
             begin = time.monotonic()
+            self.loop_starts.append(time.time())
             deadline = begin
             while not self.done.is_set():
                 t = time.monotonic() - begin
                 if t > SCRIPT[-1][0]:
                     break
-                offset_mm, grab, pin = script_at(t)
-                self._publish(self.point + offset_mm * 1e-3 * self.normal, grab, pin)
+                self._publish(self.tool_at(t), *script_at(t)[2:])
                 deadline += period
                 delay = deadline - time.monotonic()
                 if delay > 0:
@@ -149,6 +171,11 @@ class SimulatedDevice(Node):
                     deadline = time.monotonic()  # late: skip the missed periods, as a driver does (no burst)
             loop += 1
         self.done.set()
+
+    def tool_at(self, t: float) -> np.ndarray:
+        """The tool point (model frame) ``t`` seconds into the script."""
+        normal_mm, tangent_mm, _, _ = script_at(t)
+        return self.point + (normal_mm * 1e-3 + self.tool_radius) * self.normal + tangent_mm * 1e-3 * self.tangent
 
     def _publish(self, model_point: np.ndarray, grab: bool, pin: bool) -> None:
         stamp = self.get_clock().now().to_msg()
