@@ -166,8 +166,10 @@ def block() -> ContactCase:
 
     FE: the quarter x, y >= 20 mm (rollers on the two cut planes, which the press's axis
     lies in), cells of 0.5 mm within 8 mm of the axis and of the top face, 1 mm elsewhere:
-    24 389 nodes, 73 167 dofs, 2-4 solves of 5-20 s each here (two busy cores). On the
-    uniform 1 mm voxels the force is 1-3 % lower (measured in the tests).
+    24 389 nodes, 73 167 dofs, 2-4 active-set solves, 30-120 s a press here (two cores shared
+    with other jobs). R = 3 mm, 1 mm deep, nu = 0.45 (the smallest contact, a = 1.7 mm): 50.5 mN,
+    full integration 51.4; on the block's own 1 mm voxels 46.4 and 50.6
+    (``test_block_case_fe_is_converged_on_its_voxels``).
     """
     volume = Volume(mask=np.ones(BLOCK_SHAPE, dtype=bool), spacing=np.full(3, MM),
                     origin=np.full(3, 0.5 * MM), direction=np.eye(3), source="contact_cases.block",

@@ -491,9 +491,10 @@ def test_bad_contact_input():
 #
 # How big the block must be (axis normal, nu = 0.45, R = 8 mm, 1 mm deep, a = 2.8 mm; a cube of
 # side L, bottom bonded, sides free; 1 mm cells under the sphere growing x1.3 outward):
-# F / Hertz = 1.137 / 1.055 / 1.021 / 1.007 at L = 21 / 46 / 101 / 221 mm, about 1 + 2.3 mm / L:
-# the 40 x 40 x 20 mm block of the palpation cases is 1.06 x Hertz at R = 5 mm, 1 mm deep.
-# The mesh: 0.5 mm cells under the sphere change it by 0.2 % at nu = 0.45.
+# F / Hertz = 1.137 / 1.055 / 1.021 / 1.007 at L = 21 / 46 / 101 / 221 mm, about 1 + 2.3 mm / L,
+# so L = 100 mm (35 contact radii) for 2 %. The 40 x 40 x 20 mm block of the palpation cases
+# (sphere normal, selective) is 1.050 x Hertz at R = 5 mm, 1 mm deep. The mesh: 0.5 mm cells
+# under the sphere change the force by 0.2 % at nu = 0.45 (full integration: 1.0211 -> 1.0196).
 
 def _graded_edges(fine: float, extent: float, total: float, growth: float) -> np.ndarray:
     """0 ... >= ``total``: cells of ``fine`` up to ``extent``, then each ``growth`` times the last."""
@@ -665,3 +666,27 @@ def test_fem_force_is_cached_on_disk(tmp_path, monkeypatch):
     assert first.contact_area == pytest.approx(4 * direct.contact_area, rel=1e-12)
     assert case.fem_force(3 * MM, 0.5 * MM, 0.49).force != first.force    # another key
     assert len(list(tmp_path.glob("*.npz"))) == 2
+
+
+@pytest.mark.slow
+def test_block_case_fe_is_converged_on_its_voxels():
+    """The block's FE (0.5 mm cells under the sphere, selective integration) at its smallest
+    contact (R = 3 mm, 1 mm deep, a = 1.7 mm) against full integration on the same mesh and both on
+    the block's own 1 mm voxels (the quarter, which the rollers make the whole block exactly).
+    Measured here, 1 / 0.5 mm cells: selective 46.4 / 50.5 mN, full 50.6 / 51.4 mN: on the case's
+    mesh the two quadratures agree within 2 %; on the 1 mm voxels selective is 8 % low."""
+    case = contact_cases.block()
+    radius, depth = 3 * MM, 1 * MM
+    voxels = _pressed_block((40, 40, 20), quarter=True)
+    force = {}
+    for integration in ("selective", "full"):
+        on_mesh = fc.solve_contact(case.fem_mesh, youngs_modulus=contact_cases.YOUNGS_MODULUS, poisson_ratio=0.45,
+                                   clamped=case.fem_clamped, centre=case.sphere_start(radius), radius=radius,
+                                   axis_direction=case.press_direction, depth=depth, integration=integration)
+        on_voxels = _press(*voxels, radius=radius, depth=depth, rtol=1e-8, integration=integration)
+        force[integration] = 4 * on_mesh.force, 4 * on_voxels.force
+        print(f"{integration}: {1e3 * force[integration][0]:.2f} mN on the case's mesh, "
+              f"{1e3 * force[integration][1]:.2f} mN on the 1 mm voxels")
+    assert case.fem_force(radius, depth, 0.45).force == pytest.approx(force["selective"][0], rel=1e-6)
+    (low, low_voxels), (high, high_voxels) = force["selective"], force["full"]
+    assert low_voxels < low and abs(high - low) < 0.03 * low
