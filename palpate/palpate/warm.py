@@ -187,7 +187,24 @@ def _parallel_kernels(model: Any) -> None:
     sim.touch_begin("warm", grab)
     sim.touch_move("warm", grab + 1e-4)
     sim.step()
+    _press_probe(sim, model)
     _skin_every_way(model, sim.positions, sim.orientations, threads=2)
+
+
+def _press_probe(sim: Any, model: Any) -> None:
+    """A probe pressing the surface for a few steps (the contact kernels' variant of the step)."""
+    import numpy as np
+
+    vertex = np.asarray(model.vertices[0], dtype=np.float64)
+    outward = vertex - np.mean(model.particles, axis=0)
+    outward /= max(float(np.linalg.norm(outward)), 1e-12)
+    start = vertex + 2.5e-3 * outward
+    sim.probe_begin("warm", start, 2e-3, friction=0.1)
+    for k in range(3):
+        sim.probe_move("warm", start - (k + 1) * 0.5e-3 * outward)
+        sim.step()
+    sim.probe_surface_distance("warm")
+    sim.probe_end("warm")
 
 
 def _play_demo(model: Any, *, frames_hz: float = 30.0) -> list[Any]:
@@ -215,6 +232,7 @@ def _play_demo(model: Any, *, frames_hz: float = 30.0) -> list[Any]:
                                                           model_version=model.version))
         core.on_poses(poses.model_version, poses.positions, poses.orientations)
     _skin_every_way(model, poses.positions, poses.orientations)
+    _press_probe(sim, model)
     sim.clear_pins()
     sim.reset()
     return strokes
