@@ -3,8 +3,17 @@
 from __future__ import annotations
 
 import functools
+import os
+from pathlib import Path
 
 import numpy as np
+
+DATA = Path(os.environ.get("PALPATE_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+#: The real CT heart: MM-WHS 2017 case 1002's labels, all seven of them.
+CT_LABELS = DATA / "mmwhs" / "ct_train_1002_label.nii.gz"
+MMWHS_LABELS = [205, 420, 500, 550, 600, 820, 850]
+#: Typical CT numbers of the MM-WHS structures (HU): myocardium, contrast-filled pools and vessels.
+HU = {205: 120, 420: 320, 500: 340, 550: 300, 600: 310, 820: 360, 850: 330}
 
 #: The nested ball: outer radius, inner radius (the "blood pool"), voxel size, metres.
 OUTER_R, INNER_R, VOXEL = 0.012, 0.007, 0.001
@@ -40,3 +49,21 @@ def nested_ball(particles: int = 300):
                     source="nested ball", labels=(WALL, POOL, VESSEL), label_map=label_map,
                     structures=[dict(s) for s in STRUCTURES])
     return build_dual_model(volume, particles=particles)
+
+
+def synthetic_ct(labels_path: Path, out: Path, *, seed: int = 0) -> Path:
+    """A CT-like int16 image on the grid of ``labels_path`` (its header): each label's HU, the rest
+    soft tissue (-60 HU), Gaussian noise (25 HU).  MM-WHS 1002 comes without its image here."""
+    import nibabel as nib
+
+    labels = nib.load(str(labels_path))
+    values = np.asarray(labels.dataobj)
+    rng = np.random.default_rng(seed)
+    hu = np.full(values.shape, -60.0, dtype=np.float32)
+    for label, value in HU.items():
+        hu[values == label] = value
+    hu += rng.normal(0.0, 25.0, size=hu.shape).astype(np.float32)
+    image = nib.Nifti1Image(np.clip(hu, -1024, 3071).astype(np.int16), labels.affine, labels.header)
+    image.set_data_dtype(np.int16)
+    nib.save(image, str(out))
+    return out

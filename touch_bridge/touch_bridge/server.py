@@ -108,6 +108,7 @@ class _Client:
         self.model: bytes | None = None
         self.pose: bytes | None = None
         self.frames: dict[bytes, bytes] = {}  # this client's own binary frames, latest per magic
+        self.bulk: deque[bytes] = deque()     # image chunks: one at a time, between pose frames
         self.texts: deque[str] = deque(maxlen=64)
         self.rate = rate
         self.tokens = 2.0 * rate
@@ -195,7 +196,7 @@ class TouchServer:
         self._pose_frame: bytes | None = None
         self._status_text: str | None = None
         self._image_text: str | None = None
-        self._image: tuple[str, bytes] | None = None  # (path, body) of the served image volume
+        self._image_chunks: tuple[bytes, ...] = ()  # the image copy's frames, for every client
         self._image_serial = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -280,16 +281,17 @@ class TouchServer:
         replaced (latest only, like poses)."""
         self._call(self._queue_frame, client_id, bytes(frame))
 
-    def set_image(self, body: bytes, meta: dict) -> str:
-        """Serve an image volume over HTTP and tell every client (now and later) with an
-        ``image`` text frame (``meta`` plus its ``url``); returns the path it is served at."""
+    def set_image(self, body: bytes, meta: dict) -> int:
+        """Send an image volume to every client (now and later): an ``image`` text frame (``meta``,
+        its ``serial``, ``bytes`` and ``chunks``), then its bytes in ``PLPI`` frames of
+        ``protocol.IMAGE_CHUNK_BYTES``, one at a time between pose frames -- a 15 MB CT would
+        otherwise hold the poses back for its whole transfer.  Returns the image's serial."""
         self._image_serial += 1
-        path = f"/image/{self._image_serial}"
-        self._image = (path, bytes(body))
-        text = protocol.encode_text("image", url=path, bytes=len(body), **meta)
-        self._image_text = text
-        self._call(self._fan_text, text)
-        return path
+        chunks = protocol.encode_image_chunks(self._image_serial, bytes(body))
+        text = protocol.encode_text("image", serial=self._image_serial, bytes=len(body), chunks=len(chunks), **meta)
+        self._image_text, self._image_chunks = text, chunks
+        self._call(self._fan_image, text, chunks)
+        return self._image_serial
 
     def send_poses(self, version: int, positions: np.ndarray, orientations: np.ndarray) -> None:
         """Send particle poses; each client gets only the latest (never blocks, never queues)."""
@@ -308,6 +310,13 @@ class TouchServer:
         text = protocol.encode_text("status", **status)
         self._status_text = text
         self._call(self._fan_text, text)
+
+    def _fan_image(self, text: str, chunks: tuple[bytes, ...]) -> None:
+        for client in list(self._clients.values()):
+            client.texts.append(text)
+            client.bulk.clear()  # an older image's rest is not wanted
+            client.bulk.extend(chunks)
+            client.wake.set()
 
     def _call(self, function, *args) -> None:
         loop = self._loop
@@ -482,9 +491,6 @@ class TouchServer:
         if ".." in decoded.split("/") or "\\" in decoded or "\0" in decoded or "//" in path:
             return self._refuse(403, "path traversal refused", websocket=False)
         entry = self._files.get(path)
-        image = self._image
-        if entry is None and image is not None and path == image[0]:
-            entry = (image[1], "application/octet-stream")
         if entry is None:
             return self._refuse(404, "not found", websocket=False)
         body, content_type = entry
@@ -522,6 +528,7 @@ class TouchServer:
             client.texts.append(self._status_text)
         if self._image_text is not None:
             client.texts.append(self._image_text)
+            client.bulk.extend(self._image_chunks)
         self._give_model(client, self._model_frames)
         client.pose = self._pose_frame
         client.wake.set()
@@ -578,20 +585,29 @@ class TouchServer:
             while True:
                 await client.wake.wait()
                 client.wake.clear()
-                # texts, the model, the latest pose, then this client's own frames (structures,
-                # caps: the page draws the model without them)
-                while client.model is not None or client.texts or client.pose is not None or client.frames:
+                # texts, the model, then the latest pose and this client's own frames (structures,
+                # caps, image chunks: the page draws the model without them) in turns -- a slow
+                # page, whose pose slot is full again by the time a frame is out, still gets them
+                pose_last = False
+                while (client.model is not None or client.texts or client.pose is not None or client.frames
+                       or client.bulk):
+                    others = bool(client.frames or client.bulk)
                     if client.texts:
                         await connection.send(client.texts.popleft())
                     elif client.model is not None:
                         frame, client.model = client.model, None
                         await connection.send(frame)
-                    elif client.pose is not None:
+                    elif client.pose is not None and not (others and pose_last):
                         frame, client.pose = client.pose, None
                         await connection.send(frame)
                         self.stats["poses_sent"] += 1
-                    else:
+                        pose_last = True
+                    elif client.frames:
                         await connection.send(client.frames.pop(next(iter(client.frames))))
+                        pose_last = False
+                    else:
+                        await connection.send(client.bulk.popleft())
+                        pose_last = False
         except ConnectionClosed:
             pass
         except asyncio.CancelledError:

@@ -16,6 +16,7 @@ const MODEL_MAGIC = 0x4d504c50; // "PLPM" read as little-endian u32
 const POSE_MAGIC = 0x50504c50;  // "PLPP"
 const STRUCTURES_MAGIC = 0x53504c50; // "PLPS"
 const CAP_MAGIC = 0x43504c50;   // "PLPC"
+const IMAGE_MAGIC = 0x49504c50; // "PLPI"
 const TAP_PX = 24;              // a pin within this many pixels of a tap is hit
 const CUT_STEP_PX = 3;          // stroke sampling on screen
 
@@ -178,7 +179,12 @@ const counters = { models: 0, poses: 0, posesDropped: 0, sent: 0, errors: 0, fra
 let lastPose = { serial: -1, stamp: 0, version: 0, received: 0 };
 const poseListeners = [];
 
+// wall-clock (Date.now) of the last model frame's arrival, its meshes built, its first frame drawn
+const modelTimes = { received: 0, built: 0, rendered: 0 };
+
 function buildModel(buffer) {
+  modelTimes.received = Date.now();
+  modelTimes.rendered = 0;
   const dv = new DataView(buffer);
   const version = dv.getUint32(8, true);
   const V = dv.getUint32(12, true), F = dv.getUint32(16, true), P = dv.getUint32(20, true);
@@ -256,6 +262,7 @@ function buildModel(buffer) {
   measure.setModel(version, V, view.size * 0.03);
   if (clip.planes.length || structures.anyHidden()) sendView(); // the bridge makes this model's caps
   counters.models++;
+  modelTimes.built = Date.now();
 }
 
 function applyPoses(buffer) {
@@ -407,6 +414,7 @@ function onBinary(buffer) {
   else if (magic === POSE_MAGIC) applyPoses(buffer);
   else if (magic === STRUCTURES_MAGIC) onStructures(buffer);
   else if (magic === CAP_MAGIC) { const caps = parseCaps(buffer); if (caps) clip.applyCaps(caps); }
+  else if (magic === IMAGE_MAGIC) slices.onChunk(buffer);
 }
 
 function send(message) {
@@ -744,6 +752,7 @@ function frame(now) {
   slices.update(now);
   for (const listener of frameListeners) listener(now);
   renderer.render(scene, camera);
+  if (model && !modelTimes.rendered) modelTimes.rendered = Date.now();
   if (!renderer.xr.isPresenting) slices.renderInset(renderer, canvas.clientWidth, canvas.clientHeight);
   counters.frames++;
   if (frameTimes.length) frameIntervals.push(now - frameTimes[frameTimes.length - 1]);
@@ -776,6 +785,7 @@ window.__palpate = {
   fitView,
   onPose: (listener) => poseListeners.push(listener),
   frameIntervals: () => [...frameIntervals],
+  modelTimes: () => ({ ...modelTimes }),
   lastError: () => lastError,
   // a raw text frame to the bridge, as a broken or hostile page would send it (bad-input tests)
   sendText: (text) => { if (!socket || socket.readyState !== WebSocket.OPEN) return false; socket.send(text); return true; },

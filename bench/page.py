@@ -1,0 +1,285 @@
+"""Benchmark the touch page's look inside, its first model, and the pose stream beside an image.
+
+    .venv/bin/python bench/page.py [--model FILE.npz] [--seconds 6] [--rounds 2] [--out bench/results/page.json]
+
+The real CT heart: MM-WHS 1002, all seven labels (2 100 particles, ~28 k vertices), built from
+``$PALPATE_DATA/mmwhs/ct_train_1002_label.nii.gz`` (or ``--model``).  MM-WHS ships no image
+with that label map here, so the image is made from it: a CT-like volume on the labels' own
+grid (each label's typical HU, Gaussian noise; ``tests/page_models.synthetic_ct``) -- the page's cost of a slice
+does not depend on what the voxels hold.  The bridge's path runs in this process as the bridge
+node runs it (TouchServer, BridgeCore, ImageFeed), the page in headless Chromium with software
+WebGL (SwiftShader), 800 x 600.
+
+1. Page frame time (the period between drawn frames) with poses at 60 Hz: the plain page
+   against the page with one clip plane (and its cap), the axial slice (and its inset and
+   outline) and two measurements shown, rounds alternating (A B A B) in one browser.
+   Target (issue 21): at most 1.3x.
+2. First model to the page: from the bridge having the model (``BridgeCore.set_model``) to the
+   page's first frame drawn with it; the page connected before.  Target: at most 1 s.
+3. The pose stream with and without the image: 60 Hz poses through the core to a WebSocket
+   client (the page's transport, no drawing) and to the page; with the image, the bridge
+   reads, shrinks and serves it during the window and the page fetches it.  Rate and p99
+   jitter (|period - 1/60 s|) at the client and at the page.  Target: within 10 % of the run
+   without.
+
+Prints markdown tables; writes the JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+for package in ("dual_model_builder", "dual_model_sim", "touch_bridge", "msgs_py", "tests"):
+    sys.path.insert(0, str(REPO / package))
+os.environ.setdefault("NUMBA_CACHE_DIR", str(REPO / ".numba_cache"))
+
+from browser_helpers import PageBridge, chromium, missing_reason, open_page, wait_for  # noqa: E402
+from page_models import CT_LABELS, MMWHS_LABELS, synthetic_ct  # noqa: E402
+
+RESULTS = REPO / "bench" / "results" / "page.json"
+RATE_HZ = 60.0
+
+
+def ct_model(path: str | None):
+    from msgs_py import model_file
+
+    if path:
+        return model_file.load(path)
+    from dual_model_builder.pipeline import build_dual_model
+    from dual_model_builder.volume import load_volume
+
+    return build_dual_model(load_volume(CT_LABELS, labels=MMWHS_LABELS), particles=2100)
+
+
+class PoseStream:
+    """Poses through the core at 60 Hz on a thread (the sim's stream as the bridge gets it)."""
+
+    def __init__(self, bridge: PageBridge) -> None:
+        self.bridge = bridge
+        self.stop = threading.Event()
+        self.sent: list[float] = []
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        model = self.bridge.model
+        rng = np.random.default_rng(1)
+        identity = np.tile([0.0, 0.0, 0.0, 1.0], (model.n_particles, 1))
+        period, next_at = 1.0 / RATE_HZ, time.perf_counter()
+        while not self.stop.is_set():
+            positions = model.particles + rng.normal(0.0, 2e-4, model.particles.shape)
+            self.bridge.core.on_poses(model.version, positions, identity)
+            self.sent.append(time.perf_counter())
+            next_at += period
+            time.sleep(max(0.0, next_at - time.perf_counter()))
+
+    def __enter__(self) -> "PoseStream":
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join(2.0)
+
+
+class SocketClient:
+    """A WebSocket client on the page's socket that only records when pose frames arrive."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.arrivals: list[float] = []
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
+
+    async def _run(self) -> None:
+        from websockets.asyncio.client import connect
+
+        async with connect(self.url, max_size=None) as socket:
+            while not self.stop.is_set():
+                try:
+                    frame = await asyncio.wait_for(socket.recv(), 0.2)
+                except asyncio.TimeoutError:
+                    continue
+                if isinstance(frame, bytes) and frame[:4] == b"PLPP":
+                    self.arrivals.append(time.perf_counter())
+
+    def __enter__(self) -> "SocketClient":
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join(3.0)
+
+
+def stream_stats(times: list[float]) -> dict:
+    times = np.asarray(times, dtype=np.float64)
+    if times.size < 3:
+        return {"n": int(times.size)}
+    periods = np.diff(times)
+    return {"n": int(times.size), "rate_hz": float((times.size - 1) / (times[-1] - times[0])),
+            "period_p50_ms": float(1e3 * np.median(periods)),
+            "jitter_p99_ms": float(1e3 * np.percentile(np.abs(periods - 1.0 / RATE_HZ), 99))}
+
+
+def frame_stats(intervals_ms: list[float]) -> dict:
+    values = np.asarray(intervals_ms[2:], dtype=np.float64)  # the first frames may be a warm-up
+    return {"frames": int(values.size), "p50_ms": float(np.median(values)), "mean_ms": float(values.mean()),
+            "p90_ms": float(np.percentile(values, 90))}
+
+
+def page_intervals(page, seconds: float) -> list[float]:
+    page.evaluate("() => window.__palpate.frameIntervals()")  # drop what came before
+    start = page.evaluate("() => window.__palpate.stats().frames")
+    time.sleep(seconds)
+    done = page.evaluate("() => window.__palpate.stats().frames")
+    return page.evaluate(f"() => window.__palpate.frameIntervals().slice(-{max(done - start, 1)})")
+
+
+def look_inside(page, model, on: bool) -> None:
+    """One clip plane, the axial slice, two measurements (on), or none of them (off)."""
+    if not on:
+        page.evaluate("() => { window.__palpate.clip.clear(); window.__palpate.measure.clear();"
+                      " window.__palpate.slices.show(2, false); }")
+        return
+    centre = model.vertices.mean(axis=0).tolist()
+    page.evaluate(f"() => window.__palpate.clip.add({centre}, [0, 1, 0])")
+    page.wait_for_function("() => window.__palpate.clip.caps().length === 1", timeout=60000)
+    page.evaluate("() => window.__palpate.slices.show(2, true)")
+    hits = [page.evaluate(f"() => window.__palpate.pickHit({x}, {y})") for x, y in
+            ((360, 300), (440, 300), (400, 250), (400, 350))]
+    anchors = [hit["anchor"] for hit in hits if hit]
+    assert len(anchors) == 4, "the measurement taps missed the heart"
+    for a, b in (anchors[:2], anchors[2:]):
+        assert page.evaluate(f"() => window.__palpate.measure.add({json.dumps(a)}, {json.dumps(b)})")
+
+
+def bench_frames(browser, model, image: Path, seconds: float, rounds: int) -> dict:
+    with PageBridge(model, image=str(image)) as bridge, PoseStream(bridge):
+        page = open_page(browser, bridge.url)
+        wait_for(lambda: page.evaluate("() => window.__palpate.slices.state().loaded"), timeout=300,
+                 what=f"the image on the page (feed: {bridge.image.state}, {bridge.logged})")
+        page.evaluate("() => window.__palpate.slices.show(2, false)")
+        runs: dict[str, list] = {"plain": [], "clip + slice + 2 measurements": []}
+        for _ in range(rounds):
+            for label, on in (("plain", False), ("clip + slice + 2 measurements", True)):
+                look_inside(page, model, on)
+                time.sleep(1.0)  # let the caps and outlines settle
+                runs[label] += page_intervals(page, seconds)
+        page.context.close()
+    out = {label: frame_stats(values) for label, values in runs.items()}
+    out["ratio_p50"] = out["clip + slice + 2 measurements"]["p50_ms"] / out["plain"]["p50_ms"]
+    out["ratio_mean"] = out["clip + slice + 2 measurements"]["mean_ms"] / out["plain"]["mean_ms"]
+    return out
+
+
+def bench_first_model(browser, model, trials: int) -> dict:
+    from touch_bridge.synthetic import sphere_model
+
+    delays, builds = [], []
+    for _ in range(trials):
+        placeholder = sphere_model(n_lat=6, n_lon=8, particles=20)  # the page is up and connected first
+        with PageBridge(placeholder) as bridge:
+            page = open_page(browser, bridge.url, structures=False)
+            handed = time.time()
+            bridge.core.set_model(model)
+            bridge.core.on_poses(model.version, model.particles, np.tile([0.0, 0.0, 0.0, 1.0], (model.n_particles, 1)))
+            page.wait_for_function(f"() => window.__palpate.stats().modelVersion === {model.version}"
+                                   " && window.__palpate.modelTimes().rendered > 0", timeout=60000)
+            times = page.evaluate("() => window.__palpate.modelTimes()")
+            delays.append(times["rendered"] / 1e3 - handed)
+            builds.append((times["built"] - times["received"]) / 1e3)
+            page.context.close()
+    return {"trials": trials, "to_first_frame_s": delays, "median_s": float(np.median(delays)),
+            "build_on_page_median_s": float(np.median(builds))}
+
+
+def bench_stream(browser, model, image: Path, seconds: float, rounds: int) -> dict:
+    from touch_bridge.image_feed import ImageFeed
+
+    runs: dict[str, dict[str, list]] = {label: {"client": [], "page": []} for label in ("without image", "with image")}
+    for _ in range(rounds):
+        for label in runs:
+            with PageBridge(model) as bridge:
+                page = open_page(browser, bridge.url)
+                page.evaluate("() => { window.__arrivals = []; window.__palpate.onPose(() =>"
+                              " window.__arrivals.push(performance.now())); }")
+                with SocketClient(bridge.server.ws_url) as client, PoseStream(bridge):
+                    time.sleep(1.0)
+                    if label == "with image":  # read, shrunk, served and fetched inside the window
+                        feed = ImageFeed(str(image), publish=bridge.server.set_image, log_error=print,
+                                         log_info=lambda line: None).start()
+                        feed.set_model(model)
+                    time.sleep(seconds - 1.0)
+                    loaded_in_window = page.evaluate("() => window.__palpate.slices.state().loaded")
+                arrivals = page.evaluate("() => window.__arrivals")
+                runs[label]["client"].append({**stream_stats(client.arrivals), "image_on_page": loaded_in_window})
+                runs[label]["page"].append({**stream_stats([t / 1e3 for t in arrivals]), "image_on_page": loaded_in_window})
+                page.context.close()
+    return runs
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", help="a dual model .npz of the CT heart (default: built from MM-WHS 1002)")
+    parser.add_argument("--seconds", type=float, default=6.0, help="measuring window per run")
+    parser.add_argument("--rounds", type=int, default=2, help="alternating rounds of each comparison")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args(argv)
+    if missing_reason():
+        print(f"bench/page.py: {missing_reason()}", file=sys.stderr)
+        return 1
+    if not CT_LABELS.is_file():
+        print(f"bench/page.py: {CT_LABELS} not found (PALPATE_DATA)", file=sys.stderr)
+        return 1
+    started = time.perf_counter()
+    model = ct_model(args.model)
+    print(f"model: {model.n_particles} particles, {model.n_vertices} vertices, {model.faces.shape[0]} triangles "
+          f"({time.perf_counter() - started:.1f} s)")
+    results: dict = {"machine": {"cpus": os.cpu_count(), "load_before": os.getloadavg(), "python": platform.python_version()},
+                     "model": {"particles": model.n_particles, "vertices": model.n_vertices,
+                               "triangles": int(model.faces.shape[0])}}
+    with tempfile.TemporaryDirectory() as tmp, chromium() as browser:
+        image = synthetic_ct(CT_LABELS, Path(tmp) / "ct_1002_synthetic.nii")
+        results["frames"] = bench_frames(browser, model, image, args.seconds, args.rounds)
+        results["first_model"] = bench_first_model(browser, model, trials=3)
+        results["stream"] = bench_stream(browser, model, image, args.seconds, args.rounds)
+    results["machine"]["load_after"] = os.getloadavg()
+    frames = results["frames"]
+    print("\n| page frame time, MM-WHS 1002 all labels, poses at 60 Hz | frames | p50 ms | mean ms | p90 ms |")
+    print("|---|---|---|---|---|")
+    for label in ("plain", "clip + slice + 2 measurements"):
+        f = frames[label]
+        print(f"| {label} | {f['frames']} | {f['p50_ms']:.1f} | {f['mean_ms']:.1f} | {f['p90_ms']:.1f} |")
+    print(f"| ratio (target <= 1.3) | | {frames['ratio_p50']:.2f} | {frames['ratio_mean']:.2f} | |")
+    first = results["first_model"]
+    print(f"\nfirst model to the page's first frame: median {first['median_s']:.2f} s "
+          f"({', '.join(f'{d:.2f}' for d in first['to_first_frame_s'])}; the page's build "
+          f"{first['build_on_page_median_s']:.2f} s); target <= 1 s")
+    print("\n| pose stream at 60 Hz | at | rate Hz | period p50 ms | jitter p99 ms | image on the page in the window |")
+    print("|---|---|---|---|---|---|")
+    for label, where in results["stream"].items():
+        for at, runs in where.items():
+            for run in runs:
+                print(f"| {label} | {at} | {run.get('rate_hz', 0):.1f} | {run.get('period_p50_ms', 0):.1f} | "
+                      f"{run.get('jitter_p99_ms', 0):.1f} | {'yes' if run['image_on_page'] else 'no'} |")
+    print(f"\nload average before / after: {results['machine']['load_before']} / {results['machine']['load_after']}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
+    print(f"wrote {args.out} ({time.perf_counter() - started:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
