@@ -11,7 +11,14 @@ Measures, at the device (what a haptic driver would see):
   force's transport (arrival at the device minus the adapter's stamp);
 - smoothness: the p99 step between consecutive forces while pressing;
 - time to zero force after the button is released, after the sim is killed (SIGKILL), and
-  after the bridge is stopped (SIGTERM: the adapter's last wrench).
+  after the bridge is stopped (SIGTERM: the adapter's last wrench);
+- pressing with the tool's probe (the device's script: its ball 2 mm into the surface, held,
+  slid, lifted): the rate at the device while the probe presses, the deformed surface's
+  distance from the probe's surface while held (the surface = the reduced mesh skinned from
+  the sim's poses with the bridge's 8 influences; the distance = the nearest point of its
+  triangles from the probe's centre minus the radius, so negative = the mesh reaches into the
+  ball), and from the first pose frame whose mesh no longer reaches the ball as it lifts off
+  to the first zero force at the device.
 
 Prints a markdown table, writes ``bench/results/haptics.json``.
 Usage: ``python bench/haptics.py [--seconds 10]``.
@@ -92,6 +99,15 @@ class Listener:
         from nav_msgs.msg import Path as PathMsg
         self.cut_pub = self.node.create_publisher(PathMsg, names.CUT, qos.CUT)
         self.node.create_subscription(DiagnosticArray, names.DIAGNOSTICS, self._on_diagnostics, qos.DIAGNOSTICS)
+        from geometry_msgs.msg import WrenchStamped as Wrench
+        from sensor_msgs.msg import PointCloud2
+        from visualization_msgs.msg import MarkerArray
+        self.poses: list[tuple[float, int, np.ndarray, np.ndarray]] = []  # (stamp, version, positions, quats)
+        self.probe_poses: list[tuple[float, np.ndarray | None, float]] = []  # (stamp, centre or None, radius)
+        self.probe_forces: list[tuple[float, np.ndarray]] = []  # (stamp, force on the heart)
+        self.node.create_subscription(PointCloud2, names.PARTICLE_POSES, self._on_poses, qos.POSES_SUBSCRIBER)
+        self.node.create_subscription(MarkerArray, names.PROBES, self._on_probes, qos.PROBES)
+        self.node.create_subscription(Wrench, names.probe_force_topic(), self._on_probe_force, qos.PROBE_FORCE)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._stop = threading.Event()
@@ -112,6 +128,23 @@ class Listener:
     def _on_model(self, msg) -> None:
         from msgs_py import codecs
         self.models.append((time.time(), codecs.model_from_msg(msg)))
+
+    def _on_poses(self, msg) -> None:
+        from msgs_py import codecs
+        frame = codecs.poses_from_msg(msg)
+        self.poses.append((frame.stamp.sec + frame.stamp.nanosec * 1e-9, frame.model_version,
+                           frame.positions.astype(np.float32), frame.orientations.astype(np.float32)))
+
+    def _on_probes(self, msg) -> None:
+        from msgs_py import probes
+        for command in probes.probes_from_msg(msg):
+            stamp = command.stamp.sec + command.stamp.nanosec * 1e-9
+            self.probe_poses.append((stamp, command.centre, command.radius))  # centre None: DELETE
+
+    def _on_probe_force(self, msg) -> None:
+        from msgs_py import probes
+        _, force = probes.probe_force_from_msg(msg)
+        self.probe_forces.append((msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9, force))
 
     def _on_diagnostics(self, msg) -> None:
         for status in msg.status:
@@ -182,6 +215,112 @@ def cut_while_grabbing(listener: Listener, tries: int = 3) -> list[float | None]
     return out
 
 
+def _closest_on_triangles(point: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(T,) distance from ``point`` to each triangle (a, b, c) (Ericson's closest-point regions)."""
+    ab, ac, ap = b - a, c - a, point - a
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    bp, cp = point - b, point - c
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    total = va + vb + vc
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v, w = vb / total, vc / total
+        closest = a + ab * v[:, None] + ac * w[:, None]  # inside the face
+        for region, q in (
+                ((d1 <= 0) & (d2 <= 0), a), ((d3 >= 0) & (d4 <= d3), b), ((d6 >= 0) & (d5 <= d6), c),
+                ((vc <= 0) & (d1 >= 0) & (d3 <= 0), a + ab * (d1 / (d1 - d3))[:, None]),
+                ((vb <= 0) & (d2 >= 0) & (d6 <= 0), a + ac * (d2 / (d2 - d6))[:, None]),
+                ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0),
+                 b + (c - b) * ((d4 - d3) / ((d4 - d3) + (d5 - d6)))[:, None])):
+            closest = np.where(region[:, None], q, closest)
+    return np.linalg.norm(point - closest, axis=1)
+
+
+def probe_contact(listener: Listener, start: float, end: float) -> dict[str, object]:
+    """The probe measures of the window ``[start, end]`` (wall seconds) from what the listener heard."""
+    from dual_model_sim.skinning import Skinner
+
+    model = listener.models[-1][1]
+    skinner = Skinner(model, k=8)
+    faces = np.asarray(model.faces)
+    commands = sorted(listener.probe_poses, key=lambda row: row[0])
+    command_stamps = np.array([row[0] for row in commands])
+    forces = sorted(listener.probe_forces, key=lambda row: row[0])
+    force_stamps = np.array([t for t, _ in forces])
+
+    def command_at(t: float):
+        """The probe's commanded centre at ``t`` and since when it is unchanged (None: no probe)."""
+        index = int(np.searchsorted(command_stamps, t, side="right")) - 1
+        if index < 0 or commands[index][1] is None:
+            return None
+        centre, radius = commands[index][1], commands[index][2]
+        still = index
+        while still > 0 and commands[still - 1][1] is not None and \
+                np.linalg.norm(commands[still - 1][1] - centre) < 1e-6:
+            still -= 1
+        return centre, radius, commands[still][0]
+
+    def force_at(t: float) -> np.ndarray:
+        index = int(np.searchsorted(force_stamps, t, side="right")) - 1
+        return forces[index][1] if index >= 0 else np.zeros(3)
+
+    held, gaps = [], []  # surface distances while held; (stamp, distance) of every frame with a probe
+    for stamp, version, positions, quats in listener.poses:
+        if not start <= stamp <= end or version != model.version:
+            continue
+        probe = command_at(stamp)
+        if probe is None:
+            continue
+        centre, radius, since = probe
+        vertices = np.asarray(skinner.skin(positions.astype(np.float64), quats.astype(np.float64))[0], np.float64)
+        near = np.nonzero(np.linalg.norm(vertices - centre, axis=1) < radius + 8e-3)[0]
+        if near.size == 0:
+            gaps.append((stamp, np.inf))
+            continue
+        rows = faces[np.isin(faces, near).any(axis=1)]
+        distance = float(np.min(_closest_on_triangles(centre, vertices[rows[:, 0]], vertices[rows[:, 1]],
+                                                      vertices[rows[:, 2]]))) - radius
+        gaps.append((stamp, distance))
+        if stamp - since >= 0.1 and np.linalg.norm(force_at(stamp)) > 0.0:  # still for 100 ms, pressing
+            held.append(distance)
+    # Lift-offs: a frame whose mesh no longer reaches the ball right after one that did. The
+    # device's contact ends with its last non-zero force around it (within 0.3 s: the grab that
+    # follows comes later); the time is from that frame to the first zero force arriving after.
+    zero_after = []
+    records = listener.since(start)
+    nonzero = np.linalg.norm(records[:, 2:], axis=1) > 0.0
+    for (t0, d0), (t1, d1) in zip(gaps, gaps[1:]):
+        if not (d0 < 0.0 <= d1 and t1 - t0 < 0.1):
+            continue
+        around = nonzero & (records[:, 1] >= t1 - 0.3) & (records[:, 1] <= t1 + 0.3)
+        if not around.any():
+            continue
+        last = records[around, 1].max()
+        after = records[(~nonzero) & (records[:, 1] > last), 1]
+        if after.size:
+            zero_after.append(float(after.min() - t1))
+    # The device's rate while its probe presses: its wrenches stamped within a sim frame (1/60 s)
+    # whose probe force is not zero, over the time those frames cover.
+    frames = sorted({round(t, 4) for t, f in forces if start <= t <= end and np.linalg.norm(f) > 0.0})
+    in_contact = np.zeros(len(records), dtype=bool)
+    for t in frames:
+        in_contact |= (records[:, 0] >= t) & (records[:, 0] < t + 1.0 / 60.0)
+    seconds = len(frames) / 60.0
+    stamps = np.sort(records[in_contact, 0])
+    periods = np.diff(stamps)
+    periods = periods[periods < 0.2]  # within one press, not across the gap to the next
+    pressing = {"rate_hz": float(stamps.size / seconds) if seconds else 0.0,
+                "p99_jitter_ms": float(np.percentile(np.abs(periods - 1e-3), 99) * 1e3) if periods.size else 0.0,
+                "max_period_ms": float(periods.max() * 1e3) if periods.size else 0.0}
+    held_arr = np.abs(np.array(held))
+    return {"held_frames": len(held), "held_distance_mm": [float(v) * 1e3 for v in held],
+            "held_abs_distance_mm_p50": float(np.median(held_arr) * 1e3) if held else None,
+            "held_abs_distance_mm_max": float(held_arr.max() * 1e3) if held else None,
+            "zero_after_leaving_s": zero_after,
+            "pressing": pressing, "pressing_seconds": seconds}
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="length of the steady-rate window")
@@ -218,6 +357,7 @@ def main() -> int:
             results["force_max_n"] = float(np.linalg.norm(forces, axis=1).max()) if forces.size else 0.0
             results["step_p99_n"] = float(np.percentile(steps, 99)) if steps.size else 0.0
             results["load_during"] = os.getloadavg()
+            results["probe"] = probe_contact(listener, start, start + args.seconds)
             # Grab ends (the script pins, then lets go) within the window: time to zero force.
             ends = [t for t in listener.grab_ends if start <= t <= start + args.seconds - 0.3]
             results["zero_after_grab_end_s"] = [time_to_zero(listener, t) for t in ends]
@@ -259,6 +399,22 @@ def main() -> int:
         f"| zero after sim SIGKILL | {_seconds([results['zero_after_sim_kill_s']])} | | ≤ 150 ms |",
         f"| zero after bridge SIGTERM | {_seconds([results['zero_after_bridge_sigterm_s']])} | | last message zero |",
         f"| load average before / during | {results['load_before'][0]:.2f} / {results['load_during'][0]:.2f} | | |",
+    ]
+    probe = results["probe"]
+    pressing = probe["pressing"]
+    held = probe["held_distance_mm"]
+    table += [
+        "",
+        "| pressing with the tool's probe (3 mm ball, 2 mm in) | device (haptic node) | target |",
+        "|---|---|---|",
+        f"| rate at the device while pressing | {pressing.get('rate_hz', 0):.1f} Hz "
+        f"(p99 jitter {pressing.get('p99_jitter_ms', 0):.2f} ms, {probe['pressing_seconds']:.1f} s) | ≥ 990 Hz |",
+        f"| surface distance from the probe while held, p50 / max of abs ({probe['held_frames']} frames; "
+        f"signed min / max) | "
+        + (f"{probe['held_abs_distance_mm_p50']:.3f} / {probe['held_abs_distance_mm_max']:.3f} mm "
+           f"({min(held):+.3f} / {max(held):+.3f})" if held else "none held") + " | ≤ 0.3 mm |",
+        f"| zero force after leaving the surface (first pose frame whose mesh no longer reaches the ball "
+        f"→ first zero at the device) | {_seconds(probe['zero_after_leaving_s'])} | ≤ 50 ms |",
     ]
     print("\n".join(table))
     RESULTS.mkdir(parents=True, exist_ok=True)

@@ -31,7 +31,7 @@ from msgs_py import codecs, diagnostics, names, probes, qos  # noqa: E402
 from msgs_py.values import PROBE_ADD, PROBE_DELETE  # noqa: E402
 from touch_bridge.haptic_node import HapticNode  # noqa: E402
 from touch_bridge.haptics import Surface  # noqa: E402
-from touch_bridge.sim_device_node import SimulatedDevice, surface_target  # noqa: E402
+from touch_bridge.sim_device_node import HOLD_S, SimulatedDevice, surface_target  # noqa: E402
 
 POSE, JOY, FORCE = "/test_device/pose", "/test_device/joy", "/test_device/force_command"
 
@@ -64,7 +64,15 @@ def test_a_scripted_device_presses_grabs_and_pins_and_feels_the_heart(ros):
     device = ros.add(SimulatedDevice(context=ros.context, parameter_overrides=[
         Parameter("pose_topic", value=POSE), Parameter("button_topic", value=JOY),
         Parameter("force_topic", value=FORCE), Parameter("frame_id", value="")]))
-    ros.spin_until(lambda: device.done.is_set(), timeout_s=30.0, what="the device's script")
+    # What the node sends, sampled from its 1 kHz output as the script plays (one busy executor
+    # here takes only a few dozen of the device's 1 kHz wrenches a second, whichever it reaches).
+    sent: list[tuple[float, str | None, np.ndarray]] = []
+
+    def played():
+        sent.append((time.time(), haptic.touch.mode, haptic.renderer.output.copy()))
+        return device.done.is_set()
+
+    ros.spin_until(played, timeout_s=30.0, what="the device's script")
     kinds = [codecs.touch_from_msg(m).kind for m in touches.messages]
     assert "begin" in kinds and "pin" in kinds and "unpin" in kinds and "end" in kinds
     # The free tool is a probe of the tool's radius, centred on the tool; the grab ends it.
@@ -73,19 +81,19 @@ def test_a_scripted_device_presses_grabs_and_pins_and_feels_the_heart(ros):
     adds = [c for c in commands if c.kind == PROBE_ADD]
     assert len(adds) > 20 and all(c.radius == haptic.params.tool_radius for c in adds)  # (one busy executor)
     assert any(c.kind == PROBE_DELETE for c in commands)
-    # Pressing 2 mm in (and sliding), the probe pushes into the tissue; the device is never pulled
-    # in before the grab (at 2.5 s). (That it is pushed out: the test below and bench/haptics.py; one
-    # busy executor here takes a few dozen of the 1 kHz wrenches a second, whichever it reaches.)
+    # Pressing 2 mm in, the probe pushes into the tissue, and the device is pushed out of it, never
+    # pulled in (until the slide, which meets the surface elsewhere).
     pressed = [probes.probe_force_from_msg(m)[1] for m in probe_forces.messages]
     assert min(float(f @ device.normal) for f in pressed) < -1e-3
     start = device.loop_starts[0]
-    before_grab = np.array([f for t, f in device.received if t < start + 2.5]).reshape(-1, 3)
-    assert float((before_grab @ device.normal).min(initial=0.0)) > -1e-6
+    probing = [(t - start, out @ device.normal) for t, mode, out in sent if mode == "contact" and t < start + 2.5]
+    assert max(along for _, along in probing) > 1e-3  # (on a loaded machine the press may show late)
+    assert min((along for t, along in probing if t < HOLD_S[1]), default=0.0) > -1e-6
     stamps = np.array([t for t, _ in device.received])
     forces = np.array([f for _, f in device.received])
-    norms = np.linalg.norm(forces, axis=1)
     assert forces.shape[0] > 50  # in one process and executor with the sim: the rate is bench/haptics.py's
-    assert norms.max() > 1e-4 and norms.max() <= 3.0 + 1e-9  # felt something, never above the clamp
+    outputs = np.linalg.norm([out for _, _, out in sent], axis=1)
+    assert outputs.max() <= 3.0 + 1e-9 and np.linalg.norm(forces, axis=1).max() <= 3.0 + 1e-9  # the clamp
     # The rate limit, 0.1 N per ms of the adapter's clock (a busy executor drops some messages).
     order = np.argsort(stamps)
     steps = np.linalg.norm(np.diff(forces[order], axis=0), axis=1)

@@ -350,14 +350,22 @@ class HapticNode(Node):
                 time.sleep(delay)
             elif delay < -10 * period:
                 deadline = time.monotonic()  # fell far behind (the machine stalled): start again
-            self._apply_pending_pose()
-            now, wall_ns = time.monotonic(), time.time_ns()
-            with self._lock:
-                model_force = self.renderer.tick(now)
-            pose_ns, self._pose_stamp_ns = self._pose_stamp_ns, None
-            if pose_ns is not None:  # the first force that reflects that pose (device clock = ours)
-                self._latency_ms.append((wall_ns - pose_ns) * 1e-6)
-            self._publish_force(model_force, wall_ns)
+            try:
+                self._tick()
+            except Exception:  # noqa: BLE001 - rclpy's RCLError: the context shut down under the loop
+                if self.context.ok():
+                    raise
+                return
+
+    def _tick(self) -> None:
+        self._apply_pending_pose()
+        now, wall_ns = time.monotonic(), time.time_ns()
+        with self._lock:
+            model_force = self.renderer.tick(now)
+        pose_ns, self._pose_stamp_ns = self._pose_stamp_ns, None
+        if pose_ns is not None:  # the first force that reflects that pose (device clock = ours)
+            self._latency_ms.append((wall_ns - pose_ns) * 1e-6)
+        self._publish_force(model_force, wall_ns)
 
     def _publish_force(self, model_force: np.ndarray, wall_ns: int | None = None) -> None:
         # Model frame -> device frame: only a uniform scale and an offset, so directions agree.
@@ -394,7 +402,8 @@ class HapticNode(Node):
         self.stop_force()
         with self._lock:
             events = self.touch.release()  # the probe (or grab) ends with the node
-        self._publish_events(events)
+        if self.context.ok():
+            self._publish_events(events)
         super().destroy_node()
 
 

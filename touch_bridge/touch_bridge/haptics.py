@@ -44,8 +44,9 @@ __all__ = ["PROBE_LIFETIME_S", "DeviceParams", "ForceRenderer", "SpaceMouse", "S
 
 #: The lifetime of the device's probe markers [s]: the sim ends the probe this long after the
 #: last one (they come at ``move_rate_hz`` while poses arrive), so a device or node that died
-#: leaves no probe pressing the heart.
-PROBE_LIFETIME_S = 0.5
+#: leaves no probe pressing the heart.  0.5 s ended live probes on a 2-core machine at load 8
+#: (the node's pose stream stalled that long); a second did not.
+PROBE_LIFETIME_S = 1.0
 
 
 @dataclass(frozen=True)

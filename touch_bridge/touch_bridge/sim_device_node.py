@@ -1,6 +1,7 @@
 """A simulated haptic device: a scripted tool path at 1 kHz, and a record of the force it feels.
 
-For tests, the demo and anyone without hardware.  It publishes what a haptic driver
+For tests, the demo and anyone without hardware.  It plays once the haptic node reports the
+deformed surface on ``/diagnostics`` (or ``adapter_wait_s`` after the model arrived).  It publishes what a haptic driver
 publishes (``geometry_msgs/PoseStamped`` tool poses and ``sensor_msgs/Joy`` buttons, device
 frame) and records the ``geometry_msgs/WrenchStamped`` it receives.  The script, relative
 to a surface point ``p`` of the model with outward normal ``n`` and a tangent ``t`` (the
@@ -32,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped, WrenchStamped
 from rcl_interfaces.msg import ParameterType
 from rclpy.node import Node
@@ -39,10 +41,12 @@ from sensor_msgs.msg import Joy
 from std_msgs.msg import UInt8MultiArray
 
 from msgs_py import codecs, names, qos
+from msgs_py.diagnostics import values_of
 from msgs_py.model_file import DualModel
 from msgs_py.node_params import parameter_descriptor
 from msgs_py.process import spin_node
 
+from .haptic_node import NODE_NAME as HAPTIC_NODE
 from .haptics import DeviceParams
 from .skin import make_skinner
 
@@ -106,6 +110,9 @@ class SimulatedDevice(Node):
                             "radius of the tool's probe, as the haptic node's device.tool_radius [m]"),
             "record_path": ("", ParameterType.PARAMETER_STRING, "write the received forces as JSON here"),
             "loops": (1, ParameterType.PARAMETER_INTEGER, "times to play the script (0 = forever)"),
+            "adapter_wait_s": (30.0, ParameterType.PARAMETER_DOUBLE,
+                               "play once the haptic node reports the deformed surface on /diagnostics, or after "
+                               "this long with the model [s]; 0 = at once"),
         }
         for name, (default, kind, description) in specs.items():
             self.declare_parameter(name, default, parameter_descriptor(description, kind, read_only=True))
@@ -115,10 +122,14 @@ class SimulatedDevice(Node):
         self.target = np.asarray(p["target"], dtype=np.float64) if len(p["target"]) == 3 else None
         self.record_path, self.loops = p["record_path"], int(p["loops"])
         self.tool_radius = float(p["tool_radius"])
+        self.adapter_wait_s = float(p["adapter_wait_s"])
         self._pose_pub = self.create_publisher(PoseStamped, p["pose_topic"], 100)
         self._joy_pub = self.create_publisher(Joy, p["button_topic"], 100)
         self.create_subscription(WrenchStamped, p["force_topic"], self._on_force, 1000)
         self.create_subscription(UInt8MultiArray, names.DUAL_MODEL, self._on_model, qos.MODEL)
+        self.create_subscription(DiagnosticArray, names.DIAGNOSTICS, self._on_diagnostics, qos.DIAGNOSTICS)
+        self.adapter_ready = False  # the haptic node has the deformed surface (its probe can begin)
+        self._model_at: float | None = None
         self.received: list[tuple[float, list[float]]] = []  # (stamp s, force N) of each wrench
         self.loop_starts: list[float] = []  # wall time each play of the script began
         self.point: np.ndarray | None = None
@@ -129,23 +140,33 @@ class SimulatedDevice(Node):
         self._thread: threading.Thread | None = None
         self._buttons_sent: tuple[bool, bool] | None = None
         self._joy_sent_at = -1.0
-        self.create_timer(0.1, self._exit_when_done)
+        self.create_timer(0.1, self._on_timer)
 
-    def _exit_when_done(self) -> None:
+    def _on_timer(self) -> None:
+        if self._thread is None and self._model_at is not None and (
+                self.adapter_ready or time.monotonic() - self._model_at >= self.adapter_wait_s):
+            # The script starts once the adapter sees the heart: a haptic node still loading its
+            # skinner (seconds on a busy machine) would miss the press.
+            self._thread = threading.Thread(target=self._play, name="device-script", daemon=True)
+            self._thread.start()
         if self.done.is_set() and self._thread is not None:
             self.get_logger().info(f"script done; {len(self.received)} force messages received")
             self.context.try_shutdown()  # ends rclpy.spin: the script is the whole run
 
     def _on_model(self, msg: UInt8MultiArray) -> None:
-        if self._thread is not None:
+        if self._model_at is not None:
             return  # keep pressing the same place after a cut
         model = codecs.model_from_msg(msg)
         self.point, self.normal = surface_target(model, self.target)
         self.tangent = tangent_of(self.normal)
+        self._model_at = time.monotonic()
         self.get_logger().info(f"pressing {np.round(self.point * 1e3, 1).tolist()} mm, normal "
                                f"{np.round(self.normal, 3).tolist()}")
-        self._thread = threading.Thread(target=self._play, name="device-script", daemon=True)
-        self._thread.start()
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name.startswith(f"{HAPTIC_NODE}:") and values_of(status).get("surface") == "True":
+                self.adapter_ready = True
 
     def _on_force(self, msg: WrenchStamped) -> None:
         force, _ = codecs.wrench_from_msg(msg)
