@@ -10,6 +10,7 @@
     palpate record OUT.mcap [--duration S]
     palpate replay IN.mcap [--from SECONDS | --from-step N] [--rrd OUT.rrd | --publish]
     palpate device [--ros-args ...]
+    palpate palpate MODEL.npz|phantom [--inclusion-mm 3.5] -o MAP.csv [--rrd MAP.rrd]
     palpate warm
 """
 
@@ -34,7 +35,7 @@ PHANTOM = "phantom"
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # These verbs own their options; hand them the rest of the line untouched.
-    if argv and argv[0] in ("up", "demo", "record", "replay", "device"):
+    if argv and argv[0] in ("up", "demo", "record", "replay", "device", "palpate"):
         return _run_nodes(argv[0], argv[1:])
     parser = _parser()
     args = parser.parse_args(argv)
@@ -112,6 +113,7 @@ def _parser() -> argparse.ArgumentParser:
     commands.add_parser("record", help="record the node set's topics as a ROS 2 MCAP file")
     commands.add_parser("replay", help="re-simulate a recording and compare every pose frame")
     commands.add_parser("device", help="a simulated haptic device: scripted press, grab and pin at 1 kHz")
+    commands.add_parser("palpate", help="a stiffness map: a raster of probe presses, as a table and in Rerun")
     return parser
 
 
@@ -297,6 +299,10 @@ def _run_nodes(command: str, argv: list[str]) -> int:
         from .replay import replay
 
         return replay(argv)
+    if command == "palpate":
+        from .palpation_cli import main as palpate_map
+
+        return palpate_map(argv)
     if command == "device":
         from touch_bridge.sim_device_node import main as device
 
