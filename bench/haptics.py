@@ -103,9 +103,15 @@ class Listener:
         from sensor_msgs.msg import PointCloud2
         from visualization_msgs.msg import MarkerArray
         self.poses: list[tuple[float, int, np.ndarray, np.ndarray]] = []  # (stamp, version, positions, quats)
-        self.probe_poses: list[tuple[float, np.ndarray | None, float]] = []  # (stamp, centre or None, radius)
+        self.probe_poses: list[tuple[float, np.ndarray | None, float]] = []  # (step stamp, centre or None, radius)
         self.probe_forces: list[tuple[float, np.ndarray]] = []  # (stamp, force on the heart)
         self.node.create_subscription(PointCloud2, names.PARTICLE_POSES, self._on_poses, qos.POSES_SUBSCRIBER)
+        from std_msgs.msg import String
+
+        from palpate.seek import APPLIED_TOPIC
+        self.node.create_subscription(String, APPLIED_TOPIC, self._on_applied, qos.APPLIED)
+        self.probe_markers = 0
+        self._probe_radius = 3e-3  # until a begin says (the device's default ball)
         self.node.create_subscription(MarkerArray, names.PROBES, self._on_probes, qos.PROBES)
         self.node.create_subscription(Wrench, names.probe_force_topic(), self._on_probe_force, qos.PROBE_FORCE)
         self.executor = SingleThreadedExecutor(context=self.context)
@@ -136,10 +142,20 @@ class Listener:
                            frame.positions.astype(np.float32), frame.orientations.astype(np.float32)))
 
     def _on_probes(self, msg) -> None:
-        from msgs_py import probes
-        for command in probes.probes_from_msg(msg):
-            stamp = command.stamp.sec + command.stamp.nanosec * 1e-9
-            self.probe_poses.append((stamp, command.centre, command.radius))  # centre None: DELETE
+        self.probe_markers += len(msg.markers)
+
+    def _on_applied(self, msg) -> None:
+        # Where the sim put the probe at each step (not where the device asked, which a busy
+        # machine delivers late): the step's probe calls, stamped like its pose frame.
+        record = json.loads(msg.data)
+        stamp = record["stamp"][0] + record["stamp"][1] * 1e-9
+        for call in record["calls"]:
+            if call[0] in ("probe_begin", "probe_move"):
+                if call[0] == "probe_begin":
+                    self._probe_radius = float(call[3])
+                self.probe_poses.append((stamp, np.asarray(call[2]), self._probe_radius))
+            elif call[0] == "probe_end" or (call[0] in ("model", "reset") and self.probe_poses):
+                self.probe_poses.append((stamp, None, 0.0))
 
     def _on_probe_force(self, msg) -> None:
         from msgs_py import probes
@@ -250,7 +266,7 @@ def probe_contact(listener: Listener, start: float, end: float) -> dict[str, obj
     force_stamps = np.array([t for t, _ in forces])
 
     def command_at(t: float):
-        """The probe's commanded centre at ``t`` and since when it is unchanged (None: no probe)."""
+        """The probe's centre as the sim applied it at ``t`` and since when it is unchanged (None: no probe)."""
         index = int(np.searchsorted(command_stamps, t, side="right")) - 1
         if index < 0 or commands[index][1] is None:
             return None
@@ -266,6 +282,7 @@ def probe_contact(listener: Listener, start: float, end: float) -> dict[str, obj
         return forces[index][1] if index >= 0 else np.zeros(3)
 
     held, gaps = [], []  # surface distances while held; (stamp, distance) of every frame with a probe
+    held_frames: list[dict] = []
     for stamp, version, positions, quats in listener.poses:
         if not start <= stamp <= end or version != model.version:
             continue
@@ -284,6 +301,12 @@ def probe_contact(listener: Listener, start: float, end: float) -> dict[str, obj
         gaps.append((stamp, distance))
         if stamp - since >= 0.1 and np.linalg.norm(force_at(stamp)) > 0.0:  # still for 100 ms, pressing
             held.append(distance)
+            # The vertices alone (what the contact constrains; a triangle between them reaches in
+            # further by its sagitta).
+            at_vertices = float(np.min(np.linalg.norm(vertices[near] - centre, axis=1))) - radius
+            held_frames.append({"stamp": stamp, "distance_mm": distance * 1e3, "vertex_distance_mm": at_vertices * 1e3,
+                                "still_s": stamp - since,
+                                "force_n": force_at(stamp).tolist(), "centre_mm": (centre * 1e3).tolist()})
     # Lift-offs: a frame whose mesh no longer reaches the ball right after one that did. The
     # device's contact ends with its last non-zero force around it (within 0.3 s: the grab that
     # follows comes later); the time is from that frame to the first zero force arriving after.
@@ -314,11 +337,13 @@ def probe_contact(listener: Listener, start: float, end: float) -> dict[str, obj
                 "p99_jitter_ms": float(np.percentile(np.abs(periods - 1e-3), 99) * 1e3) if periods.size else 0.0,
                 "max_period_ms": float(periods.max() * 1e3) if periods.size else 0.0}
     held_arr = np.abs(np.array(held))
+    at_vertices = np.array([frame["vertex_distance_mm"] for frame in held_frames])
     return {"held_frames": len(held), "held_distance_mm": [float(v) * 1e3 for v in held],
+            "held_vertex_distance_mm_min_max": [float(at_vertices.min()), float(at_vertices.max())] if held else None,
             "held_abs_distance_mm_p50": float(np.median(held_arr) * 1e3) if held else None,
             "held_abs_distance_mm_max": float(held_arr.max() * 1e3) if held else None,
             "zero_after_leaving_s": zero_after,
-            "pressing": pressing, "pressing_seconds": seconds}
+            "pressing": pressing, "pressing_seconds": seconds, "held": held_frames}
 
 
 def main() -> int:
@@ -329,7 +354,11 @@ def main() -> int:
 
     device_params = {f"device.{k}": v for k, v in TOPICS.items()}
     device_params.update({"device.force_on_start": True})
-    overrides = {"builder": {"state_dir": "", "particles": 2100}, "bridge": {"page": False, **device_params}}
+    # The heart tethered to its rest shape (tissue held in place): a probe only pushes, and the node
+    # set's heart floats free (no gravity, no pins), so repeated presses would push it away from the
+    # point the device's script presses.
+    overrides = {"builder": {"state_dir": "", "particles": 2100}, "sim": {"solver.tether": True},
+                 "bridge": {"page": False, **device_params}}
     bare = subprocess.Popen([sys.executable, "-c", _BARE_LOOP, str(int(args.seconds * 1000))],
                             stdout=subprocess.PIPE, text=True)
     results: dict[str, object] = {"load_before": os.getloadavg()}
@@ -412,7 +441,9 @@ def main() -> int:
         f"| surface distance from the probe while held, p50 / max of abs ({probe['held_frames']} frames; "
         f"signed min / max) | "
         + (f"{probe['held_abs_distance_mm_p50']:.3f} / {probe['held_abs_distance_mm_max']:.3f} mm "
-           f"({min(held):+.3f} / {max(held):+.3f})" if held else "none held") + " | ≤ 0.3 mm |",
+           f"({min(held):+.3f} / {max(held):+.3f}; the vertices alone "
+           f"{probe['held_vertex_distance_mm_min_max'][0]:+.3f} / {probe['held_vertex_distance_mm_min_max'][1]:+.3f})"
+           if held else "none held") + " | ≤ 0.3 mm |",
         f"| zero force after leaving the surface (first pose frame whose mesh no longer reaches the ball "
         f"→ first zero at the device) | {_seconds(probe['zero_after_leaving_s'])} | ≤ 50 ms |",
     ]
