@@ -9,7 +9,8 @@ newtons. Pure numpy/scipy and the builder's loader; no ROS.
                ``block()``                                  ``heart_wall()``
 =============  ===========================================  ===========================================
 body           40 x 40 x 20 mm, 1 mm voxels, occupying      MM-WHS CT 1002 label 205 (LV myocardium),
-               [0, 40] x [0, 40] x [0, 20] mm                the CT's 0.49 x 0.49 x 0.63 mm voxels
+               [0, 40] x [0, 40] x [0, 20] mm                smoothed (2 mm Gaussian, level 0.5), on
+                                                            the CT's 0.49 x 0.49 x 0.63 mm voxels
 held           the bottom layer of voxels (FE: the nodes    the base: voxels within ``BASE_SLAB_M`` of
                of the bottom face clamped)                  the base-most voxel along the long axis
                                                             (FE: the nodes there), as bench/material.py
@@ -17,8 +18,12 @@ pressed at     the top face's centre, along -z              the LV free wall's e
                                                             base to apex, along the inward normal
 FE mesh        a quarter of the block (it is symmetric),    a graded grid of the CT voxels: 1 mm cells
                0.5 mm cells within 8 mm of the press        within 10 mm of the press point, ~3 mm
-               axis and the top, 1 mm elsewhere             elsewhere (majority of the CT voxels)
+               axis and the top, 1 mm elsewhere             elsewhere (majority of the CT voxels);
+                                                            its surface nodes meet the sphere on the
+                                                            smooth surface (``fem_contact_points``)
 =============  ===========================================  ===========================================
+
+Both FE models use selective reduced integration (``INTEGRATION``).
 
 The sphere starts touching the FE surface (``fem_contact.touching_centre`` from ``press_point``
 along ``press_direction``) and moves ``depth`` along ``press_direction``; a simulated probe
@@ -26,16 +31,18 @@ should do the same on its own surface, so that both depths count from first touc
 
 Data: the heart reads ``$PALPATE_DATA`` or ``../shared/data`` beside the repository;
 ``heart_wall()`` is None when the file is absent (tests skip on that). Solves are cached in the
-process and on disk under ``.pytest_cache/fem_contact/`` (keyed by the inputs and the FE code).
+process and on disk under ``.pytest_cache/fem_contact/`` (keyed by the inputs and the FE code,
+docstrings and comments aside).
 """
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import hashlib
 import os
-from dataclasses import dataclass
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -204,9 +211,10 @@ def _two_cell_edges(fine_extent: float, total: float, fine: float, coarse: float
 #: Graded heart FE grid, ``(reach, cell)`` in metres from the press point outward along each grid
 #: axis: cells of about ``cell`` (whole CT voxels; 0 = one voxel) up to ``reach``, the last level
 #: beyond; a cell is foreground where at least half its CT voxels are (``fem_reference.coarsen``'s
-#: rule). R = 5 mm, 1 mm deep, nu = 0.45: 36.0 mN with 1 mm cells to 10 mm and 3 mm beyond, 36.6
-#: with 2 mm beyond (the far field matters little), 31.8 with the CT's voxels to 6 mm (the
-#: staircase under the sphere does: finer is softer).
+#: rule). 14 635 elements, 55 626 dofs, 1-3 min a press here (two cores shared with other jobs).
+#: nu = 0.45, 1 mm deep: R = 3 mm 17.9 mN, R = 8 mm 21.0 mN; with the CT's own voxels to 6 mm and
+#: 3 mm cells beyond (92 241 dofs, 4-5 min) 19.4 and 21.9 mN: these 1 mm cells read 8 / 4 % low,
+#: as on the block (selective integration is soft where a contact spans few cells).
 HEART_LEVELS = ((10e-3, 1e-3), (np.inf, 3e-3))
 
 
@@ -215,8 +223,9 @@ def heart_wall() -> ContactCase | None:
     """MM-WHS 1002 label 205, smoothed, base held, pressed on the LV free wall; None without the data.
 
     The voxels are the label's mask smoothed by a Gaussian of ``SURFACE_SIGMA_M`` and cut at 0.5
-    (its largest piece): the segmentation's own surface has bumps of 0.2-0.8 mm, which under a
-    1 mm press would be pressed instead of the wall. The simulation builds from these voxels too.
+    (its largest piece): the segmentation's own surface has bumps of a few tenths of a millimetre
+    (``SURFACE_SIGMA_M``), which a 1 mm press would press instead of the wall. The simulation
+    builds from these voxels too.
 
     The long axis is the voxels' first principal axis, pointing away from the left atrium
     (label 420) towards the apex (bench/material.py's rule); the free wall is the side away from
@@ -225,9 +234,14 @@ def heart_wall() -> ContactCase | None:
     centre to the LV myocardium's (made normal to the long axis), last crosses the smooth
     surface (the 0.5 level of that smoothed field, interpolated) — the epicardium. The press direction is the inward normal there (that field's gradient).
 
-    FE: a graded grid of the CT's voxels (``HEART_LEVELS``: the CT's own voxels near the press
-    point, 3 mm cells far away), its largest 6-connected piece, the base slab's nodes clamped;
-    the surface nodes near the press meet the sphere where they project onto the smooth surface.
+    FE: a graded grid of the CT's voxels (``HEART_LEVELS``: 1 mm cells near the press point,
+    3 mm cells far away), its largest 6-connected piece, the base slab's nodes clamped; the
+    surface nodes near the press meet the sphere where they project onto the smooth surface.
+
+    Held at the base alone, the ventricle moves as a whole: 42-58 % of the press depth is the
+    wall 25-35 mm away moving along with it (R = 3-8 mm, 1-2 mm deep), so this case's force is
+    as much the ventricle's bending about its base as the local indentation (hence its weak
+    dependence on R).
     """
     if not MMWHS_1002.is_file():
         return None
@@ -406,10 +420,19 @@ def _unfold(solution: fem_contact.ContactSolution, case: ContactCase) -> fem_con
         area_radius=float(np.sqrt(area / np.pi)), active_count=int(copies[solution.active].sum()))
 
 
+def _code(path: Path) -> bytes:
+    """The module's syntax tree less its docstrings: what the FE computes, not how it is described."""
+    tree = ast.parse(path.read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef)) and ast.get_docstring(node) is not None:
+            node.body = node.body[1:] or [ast.Pass()]
+    return ast.dump(tree).encode()
+
+
 def _cache_key(case: ContactCase, radius: float, depth: float, nu: float, E: float) -> str:
     digest = hashlib.sha256(INTEGRATION.encode())
     for path in (Path(fem_contact.__file__), Path(fem.__file__)):
-        digest.update(path.read_bytes())
+        digest.update(_code(path))
     mesh = case.fem_mesh
     points = mesh.nodes if case.fem_contact_points is None else case.fem_contact_points
     for array in (mesh.nodes, mesh.hexes, mesh.element_sizes(), case.fem_clamped, points, case.press_point,

@@ -612,6 +612,7 @@ def test_block_case_geometry_and_hold():
         case.held_voxels(np.zeros(3))
 
 
+@pytest.mark.slow
 def test_heart_case_press_on_the_free_wall_and_hold():
     heart = _heart()
     volume, point, direction = heart.volume, heart.press_point, heart.press_direction
