@@ -21,6 +21,8 @@
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>rosidl_generator_py</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <!-- palpate palpate: the map's interpolation onto the surface -->
+  <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-trimesh</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
