@@ -143,14 +143,18 @@ class ContactCase:
                                            self.press_point, self.press_direction, radius)
 
     def fem_force(self, radius: float, depth: float, poisson_ratio: float,
-                  youngs_modulus: float = YOUNGS_MODULUS) -> fem_contact.ContactSolution:
+                  youngs_modulus: float = YOUNGS_MODULUS, *, normal: str = "sphere") -> fem_contact.ContactSolution:
         """FE contact of a rigid frictionless sphere of ``radius`` pressed ``depth`` (metres).
+
+        ``normal`` as ``fem_contact.solve_contact``'s: "sphere" (the sphere's own normal, what a
+        probe pushes along) or "axis" (Hertz's idealisation; its force follows Hertz's
+        ``1 / (1 - nu**2)``, the sphere normal's far less: see ``fem_contact``).
 
         Cached in this process and on disk. For a symmetric FE mesh the totals (``reaction``,
         ``force``, ``contact_area``, ``area_radius``, ``active_count``) are the whole body's; the
         per-node arrays are the FE mesh's own.
         """
-        return fem_force(self, float(radius), float(depth), float(poisson_ratio), float(youngs_modulus))
+        return fem_force(self, float(radius), float(depth), float(poisson_ratio), float(youngs_modulus), normal)
 
 
 def cases() -> list[ContactCase]:
@@ -429,8 +433,8 @@ def _code(path: Path) -> bytes:
     return ast.dump(tree).encode()
 
 
-def _cache_key(case: ContactCase, radius: float, depth: float, nu: float, E: float) -> str:
-    digest = hashlib.sha256(INTEGRATION.encode())
+def _cache_key(case: ContactCase, radius: float, depth: float, nu: float, E: float, normal: str) -> str:
+    digest = hashlib.sha256(f"{INTEGRATION} {normal}".encode())
     for path in (Path(fem_contact.__file__), Path(fem.__file__)):
         digest.update(_code(path))
     mesh = case.fem_mesh
@@ -442,9 +446,10 @@ def _cache_key(case: ContactCase, radius: float, depth: float, nu: float, E: flo
 
 
 @lru_cache(maxsize=64)
-def fem_force(case: ContactCase, radius: float, depth: float, nu: float, E: float) -> fem_contact.ContactSolution:
+def fem_force(case: ContactCase, radius: float, depth: float, nu: float, E: float,
+              normal: str = "sphere") -> fem_contact.ContactSolution:
     """:meth:`ContactCase.fem_force` (cached here and on disk under ``CACHE``)."""
-    path = CACHE / f"{_cache_key(case, radius, depth, nu, E)}.npz"
+    path = CACHE / f"{_cache_key(case, radius, depth, nu, E, normal)}.npz"
     if path.is_file():
         with np.load(path) as stored:
             fields = {f.name: stored[f.name] for f in dataclasses.fields(fem_contact.ContactSolution)}
@@ -452,7 +457,7 @@ def fem_force(case: ContactCase, radius: float, depth: float, nu: float, E: floa
     solution = fem_contact.solve_contact(
         case.fem_mesh, youngs_modulus=E, poisson_ratio=nu, clamped=case.fem_clamped, integration=INTEGRATION,
         centre=case.sphere_start(radius), radius=radius, axis_direction=case.press_direction, depth=depth,
-        contact_points=case.fem_contact_points)
+        contact_points=case.fem_contact_points, normal=normal)
     solution = _unfold(solution, case)
     CACHE.mkdir(parents=True, exist_ok=True)
     partial = path.with_suffix(f".{os.getpid()}.tmp.npz")

@@ -23,6 +23,19 @@ back as well cycled at the rim for 50 iterations (DESIGN.md, third round). After
 surface node's distance from the moved sphere is checked: ``max_penetration`` is how far the
 deepest one lies inside it (release can only be wrong by leaving a node free that should touch).
 
+Accuracy (tests/test_fem_reference.py: a 100 mm cube, 1 mm cells under the sphere, R = 8 mm,
+1 mm deep, a / R = 0.35; the cube itself adds about 2 %): with ``normal="axis"``, Hertz within
+1.5 % at nu = 0.3, 0.45 and 0.49 (selective integration; full integration locks, +11 % at 0.49)
+and Johnson's radial surface displacement within 4-12 %; with the sphere's normal 2-4 % below
+Hertz at nu = 0.45-0.49.
+
+The sphere's normal and Poisson's ratio. Along the sphere's normal the pressure has an outward
+part ``r / R`` across the press, which Hertz's theory (``a << R``) leaves out; through the
+``1 - 2 nu`` coupling of surface shear and normal displacement it stiffens a compressible body
+and not an incompressible one. So with the sphere's own normal the force follows Hertz's
+``1 / (1 - nu**2)`` much less: on the cube, R = 5 mm, 1 mm deep (a / R = 0.45), 60.7 / 64.2 mN
+at nu = 0 / 0.45 against the axis normal's 53.3 / 66.1 (Hertz 53.7 / 67.3).
+
 Units: metres, newtons, pascals. ROS-free: numpy, scipy, pyamg (through ``fem_reference``).
 """
 
