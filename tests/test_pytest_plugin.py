@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import fcntl
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -414,7 +415,10 @@ def test_the_readme_and_the_worked_example_pass_outside_the_repository(tmp_path,
 def test_pytest_examples_runs_with_the_repositorys_settings(warm):
     result = _pytest(["examples/", "-q", "-p", "no:cacheprovider", f"--palpate-model-cache={warm}"], REPO)
     assert result.returncode == 0, (result.stdout + result.stderr)[-4000:]
-    assert "2 passed" in result.stdout
+    # every example test function ran and passed (none skipped or deselected)
+    expected = sum(len(re.findall(r"^def test_", path.read_text(encoding="utf-8"), flags=re.M))
+                   for path in sorted((REPO / "examples").glob("test_*.py")))
+    assert expected >= 2 and f"{expected} passed" in result.stdout, result.stdout[-2000:]
 
 
 # --------------------------------------------------------------------------- this suite's own isolation
