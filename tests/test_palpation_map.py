@@ -49,20 +49,20 @@ def test_a_sphere_first_touches_a_face_an_edge_or_a_vertex_where_geometry_says()
     vertices, faces = _square()
     down = np.array([0.0, 0.0, -1.0])
     # a face: the centre one radius above the plane
-    centre = palpation._touching_centre(vertices, faces, np.array([0.2, 0.3, 0.0]), down, 0.5)
+    centre = palpation.touching_centre(vertices, faces, np.array([0.2, 0.3, 0.0]), down, 0.5)
     np.testing.assert_allclose(centre, [0.2, 0.3, 0.5], atol=1e-12)
     # an edge (x = 1), the sphere coming down beside it: at radius from the edge's line
-    centre = palpation._touching_centre(vertices, faces, np.array([1.3, 0.0, 0.0]), down, 0.5)
+    centre = palpation.touching_centre(vertices, faces, np.array([1.3, 0.0, 0.0]), down, 0.5)
     np.testing.assert_allclose(centre, [1.3, 0.0, np.sqrt(0.5**2 - 0.3**2)], atol=1e-12)
     # a vertex (1, 1), the sphere coming down beyond both edges
-    centre = palpation._touching_centre(vertices, faces, np.array([1.2, 1.2, 0.0]), down, 0.5)
+    centre = palpation.touching_centre(vertices, faces, np.array([1.2, 1.2, 0.0]), down, 0.5)
     np.testing.assert_allclose(centre, [1.2, 1.2, np.sqrt(0.5**2 - 0.08)], atol=1e-12)
     # along a slant: the sphere comes along (1, 0, -1)/sqrt2 and meets the face
     slant = np.array([1.0, 0.0, -1.0]) / np.sqrt(2)
-    centre = palpation._touching_centre(vertices, faces, np.array([0.0, 0.0, 0.0]), slant, 0.5)
+    centre = palpation.touching_centre(vertices, faces, np.array([0.0, 0.0, 0.0]), slant, 0.5)
     assert centre[2] == pytest.approx(0.5, abs=1e-12)
     with pytest.raises(ValueError, match="nothing to press"):
-        palpation._touching_centre(vertices, faces, np.array([5.0, 5.0, 0.0]), down, 0.5)
+        palpation.touching_centre(vertices, faces, np.array([5.0, 5.0, 0.0]), down, 0.5)
 
 
 def test_the_raster_is_a_grid_on_the_surface_that_its_rays_meet(block):
@@ -84,7 +84,7 @@ def test_press_normals_are_the_faces_normal_at_the_probes_scale(block):
     points = np.array([[10.0, 10.0, 10.0], [0.0, 10.0, 5.0]]) * MM
     points[:, 2] = [block.vertices[:, 2].max(), 5 * MM]
     points[1, 0] = block.vertices[:, 0].min()
-    normals = palpation._press_normals(block.vertices, block.faces.astype(np.int64), points, 2 * MM)
+    normals = palpation.press_normals(block.vertices, block.faces.astype(np.int64), points, 2 * MM)
     np.testing.assert_allclose(normals[0], [0, 0, -1], atol=1e-6)  # the flat top
     assert normals[1] @ [1, 0, 0] > np.cos(np.radians(3))  # the side's reduced rows stand in by < 0.1 mm
 

@@ -39,8 +39,8 @@ from .params import SolverParams
 from .skinning import Skinner
 from .solver import Simulation
 
-__all__ = ["Press", "StiffnessMap", "boundary_particles", "press", "stiffness_map", "surface_raster",
-           "vertex_values", "CSV_COLUMNS"]
+__all__ = ["CSV_COLUMNS", "Press", "StiffnessMap", "boundary_particles", "press", "press_normals", "stiffness_map",
+           "surface_raster", "touching_centre", "vertex_values"]
 
 #: The probe starts this many radii outside its first touch (it then moves in at the ramp's pace).
 START_CLEARANCE = 0.1
@@ -206,9 +206,17 @@ def _face_geometry(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray,
     return (a + b + c) / 3.0, cross / np.maximum(twice, 1e-300)[:, None], 0.5 * twice
 
 
-def _press_normals(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, scale: float) -> np.ndarray:
+def press_normals(vertices, faces, points, scale: float) -> np.ndarray:
     """(n, 3) inward unit normals at ``points``: minus the area-weighted normal of the faces
-    whose centroid lies within ``scale`` (the nearest face's alone where none does)."""
+    whose centroid lies within ``scale`` (the nearest face's alone where none does).
+
+    ``vertices`` (V, 3) float and ``faces`` (F, 3) int (counter-clockwise from outside) are a
+    triangle mesh, ``points`` (n, 3) float on it, metres; ``scale`` > 0, metres (the probe's radius).
+    """
+    vertices = _points("vertices", vertices)
+    faces = np.asarray(faces, dtype=np.int64)
+    points = _points("points", points)
+    scale = _positive("scale", scale)
     centroid, normal, area = _face_geometry(vertices, faces)
     out = np.empty_like(points)
     for i, p in enumerate(points):
@@ -345,10 +353,10 @@ def boundary_particles(model: DualModel, axes: Sequence[int] = (0, 1, 2)) -> np.
 # ---------------------------------------------------------------------- pressing
 
 
-def _touching_centre(vertices: np.ndarray, faces: np.ndarray, point: np.ndarray, normal: np.ndarray,
-                     radius: float) -> np.ndarray:
+def touching_centre(vertices, faces, point, normal, radius: float) -> np.ndarray:
     """Centre of the sphere of ``radius`` that, moved along ``normal`` towards ``point``, first
-    touches the triangle mesh (``vertices``, ``faces``): a face, an edge or a vertex.
+    touches the triangle mesh (``vertices`` (V, 3), ``faces`` (F, 3)): a face, an edge or a
+    vertex.  Metres; ``normal`` is normalised here.  ``ValueError`` when it meets nothing.
 
     The sphere comes from ``3 radius`` outside ``point``; the first contact is the least
     travel over the triangles near the press axis of (face) the centre at ``radius`` from
@@ -356,6 +364,11 @@ def _touching_centre(vertices: np.ndarray, faces: np.ndarray, point: np.ndarray,
     from the edge's line with its foot on the edge, (vertex) the centre at ``radius`` from
     the vertex.
     """
+    vertices = _points("vertices", vertices)
+    faces = np.asarray(faces, dtype=np.int64)
+    point = _points("point", point)[0]
+    normal = _unit_rows("normal", normal, 1)[0]
+    radius = _positive("radius", radius)
     start = point - 3.0 * radius * normal
     a, b, c = (vertices[faces[:, k]] for k in range(3))
     reach = radius + np.maximum(np.linalg.norm(b - a, axis=1), np.linalg.norm(c - a, axis=1))
@@ -468,7 +481,7 @@ def press(sim: Simulation, point, normal, *, radius: float = 3e-3, depth: float 
         raise ValueError(f"max_frames must be an integer >= {RAMP_FRAMES}, got {max_frames!r}")
     if surface is None:
         surface = Skinner(sim.model).skin(sim.positions, sim.orientations)[0]
-    touch = _touching_centre(np.asarray(surface, dtype=np.float64), np.asarray(sim.model.faces, dtype=np.int64),
+    touch = touching_centre(np.asarray(surface, dtype=np.float64), np.asarray(sim.model.faces, dtype=np.int64),
                              point, normal, radius)
     start = touch - START_CLEARANCE * radius * normal
     travel = depth + START_CLEARANCE * radius
@@ -537,7 +550,7 @@ def stiffness_map(model: DualModel, points, *, normals=None, radius: float = 3e-
     faces = np.asarray(model.faces, dtype=np.int64)
     if faces.size == 0:
         raise ValueError("the model has no surface mesh to press")
-    normals = (_press_normals(vertices, faces, points, radius) if normals is None
+    normals = (press_normals(vertices, faces, points, radius) if normals is None
                else _unit_rows("normals", normals, points.shape[0]))
     n_particles = int(np.asarray(model.particles).shape[0])
     pins = np.zeros(0, dtype=np.int64) if pins is None else np.asarray(pins)
