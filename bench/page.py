@@ -166,17 +166,18 @@ def look_inside(page, model, on: bool) -> None:
 
 
 def bench_frames(browser, model, image: Path, seconds: float, rounds: int) -> dict:
-    with PageBridge(model, image=str(image)) as bridge, PoseStream(bridge):
+    with PageBridge(model, image=str(image)) as bridge:
         page = open_page(browser, bridge.url)
-        wait_for(lambda: page.evaluate("() => window.__palpate.slices.state().loaded"), timeout=300,
+        wait_for(lambda: page.evaluate("() => window.__palpate.slices.state().loaded"), timeout=600,
                  what=f"the image on the page (feed: {bridge.image.state}, {bridge.logged})")
         page.evaluate("() => window.__palpate.slices.show(2, false)")
         runs: dict[str, list] = {"plain": [], "clip + slice + 2 measurements": []}
-        for _ in range(rounds):
-            for label, on in (("plain", False), ("clip + slice + 2 measurements", True)):
-                look_inside(page, model, on)
-                time.sleep(1.0)  # let the caps and outlines settle
-                runs[label] += page_intervals(page, seconds)
+        with PoseStream(bridge):
+            for _ in range(rounds):
+                for label, on in (("plain", False), ("clip + slice + 2 measurements", True)):
+                    look_inside(page, model, on)
+                    time.sleep(1.0)  # let the caps and outlines settle
+                    runs[label] += page_intervals(page, seconds)
         page.context.close()
     out = {label: frame_stats(values) for label, values in runs.items()}
     out["ratio_p50"] = out["clip + slice + 2 measurements"]["p50_ms"] / out["plain"]["p50_ms"]

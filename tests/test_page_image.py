@@ -4,6 +4,8 @@ bridge's feed, the builder's image_path and ``palpate up --image``."""
 from __future__ import annotations
 
 import json
+import urllib.error
+import urllib.request
 
 import numpy as np
 import pytest
@@ -121,22 +123,51 @@ def test_the_bridge_feed_serves_a_matching_image_and_refuses_another(pat4, tmp_p
     assert broken.state.startswith("refused:") and "file not found" in errors[-1]
 
 
-def test_the_server_sends_the_image_in_chunks_between_poses(tmp_path):
+def test_the_server_serves_the_image_bytes_even_to_a_slow_reader():
+    """A CT's copy is 15 MB: the response must reach a reader slower than the WebSocket close
+    timeout (websockets aborts a plain-HTTP connection that long after the response)."""
+    import socket as sockets
+
+    body = np.random.default_rng(2).integers(0, 256, 12_000_000, dtype=np.uint8).tobytes()
+    with TouchServer() as server:
+        path = server.set_image(body, {"shape": [len(body), 1, 1]})
+        with sockets.create_connection(("127.0.0.1", server.port), timeout=30) as conn:
+            conn.sendall(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n\r\n".encode())
+            received = b""
+            while len(received) < len(body) + 1000:
+                chunk = conn.recv(1 << 16)
+                if not chunk:
+                    break
+                received += chunk
+                if len(received) < 2_000_000:
+                    __import__("time").sleep(0.002)  # a slow start: the body takes > 1 s to read
+        head, _, got = received.partition(b"\r\n\r\n")
+        assert head.startswith(b"HTTP/1.1 200") and b"application/octet-stream" in head
+        assert got == body
+        with pytest.raises(urllib.error.HTTPError) as refused:
+            urllib.request.urlopen(f"http://127.0.0.1:{server.port}/image/99")
+        assert refused.value.code == 404
+
+
+def test_a_slow_client_gets_its_frames_between_its_poses():
+    """The pose slot refills while a slow page reads; its own frames (caps) still go, in turns."""
     from websockets.sync.client import connect
 
-    from touch_bridge import protocol
-
-    body = np.random.default_rng(2).integers(0, 256, 3 * protocol.IMAGE_CHUNK_BYTES + 77, dtype=np.uint8).tobytes()
+    positions, orientations = np.zeros((5000, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (5000, 1))
     with TouchServer() as server:
-        serial = server.set_image(body, {"shape": [len(body), 1, 1]})
         with connect(server.ws_url, max_size=None) as socket:
-            frames = [socket.recv(timeout=10) for _ in range(6)]  # welcome, image, 4 chunks
-        announced = json.loads(frames[1])
-        assert announced["type"] == "image" and announced["serial"] == serial and announced["chunks"] == 4
-        assert announced["bytes"] == len(body) and announced["shape"] == [len(body), 1, 1]
-        assert protocol.decode_image_chunks(frames[2:]) == (serial, body)
-        with pytest.raises(ValueError, match="incomplete"):
-            protocol.decode_image_chunks(frames[2:5])
+            socket.recv(timeout=10)  # welcome
+            client = server.clients[0]
+            kinds = []
+            for n in range(3):
+                server.send_to(client, b"PLPC" + bytes([n]) * 100)
+                while kinds.count(b"PLPC") < n + 1:
+                    server.send_poses(1, positions, orientations)  # always a new pose waiting
+                    server.send_poses(1, positions, orientations)
+                    frame = socket.recv(timeout=10)
+                    kinds.append(frame[:4])
+                    assert len(kinds) < 30, kinds
+            assert kinds.count(b"PLPC") == 3 and b"PLPP" in kinds
 
 
 def test_palpate_up_image_reaches_the_builder_and_the_bridge(tmp_path):
@@ -175,24 +206,3 @@ def test_the_builder_refuses_an_image_on_another_grid(palpate_node_set):
     assert builder.image_state.startswith("refused: pat0-label.nii.gz: its grid differs from the labels': "
                                           "shape 127x207x141 against 83x95x119")
     assert palpate_node_set.model.n_particles == 200  # the model is built and published all the same
-
-
-def test_a_slow_client_gets_the_image_between_its_poses():
-    """The pose slot refills while a slow page reads; the image's chunks still go, in turns."""
-    from websockets.sync.client import connect
-
-    from touch_bridge import protocol
-
-    body = bytes(2 * protocol.IMAGE_CHUNK_BYTES)
-    positions, orientations = np.zeros((5000, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (5000, 1))
-    with TouchServer() as server:
-        with connect(server.ws_url, max_size=None) as socket:
-            socket.recv(timeout=10)  # welcome
-            server.set_image(body, {"shape": [len(body), 1, 1]})
-            kinds = []
-            while kinds.count(b"PLPI") < 2:
-                server.send_poses(1, positions, orientations)  # always a new pose waiting
-                server.send_poses(1, positions, orientations)
-                frame = socket.recv(timeout=10)
-                kinds.append(frame[:4] if isinstance(frame, bytes) else "text")
-            assert b"PLPP" in kinds and len(kinds) < 12

@@ -142,7 +142,7 @@ def test_the_outline_is_where_the_deforming_surface_crosses_the_slice(page, brid
 def test_a_bad_image_message_is_refused_and_the_page_keeps_working(page, bridge):
     loads = state(page)["loads"]
     meta = dict(state(page)["meta"])
-    for key in ("type", "serial", "bytes", "chunks"):
+    for key in ("type", "url", "bytes"):
         meta.pop(key)
     bridge.server.set_image(b"\0" * 10, {**meta, "shape": [2, 2, 2]})  # 10 bytes for 8 voxels
     page.wait_for_function("() => window.__palpate.slices.state().problem === 'size does not match the shape'")

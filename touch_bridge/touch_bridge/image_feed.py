@@ -5,8 +5,8 @@ for the builder and the bridge alike).  The builder checks the image against the
 builds from; the bridge reads the file itself, once, on a thread of its own, and checks it
 against each model it receives (a model carries its label grid: ``shape``, ``spacing``,
 ``origin``, ``direction``).  No new topic: a 15 MB latched ROS message would cross DDS to every
-subscriber for one consumer, and the page gets the copy from the bridge's page server anyway
-(``TouchServer.set_image``: chunks on the page's socket, in turns with the pose frames).
+subscriber for one consumer, and the page fetches the copy over the bridge's page server anyway
+(``TouchServer.set_image``, ``/image/<n>``).
 
 :class:`ImageFeed` never blocks the bridge: reading and shrinking the image (0.4 s for HVSMR
 pat4, ~1.5 s for a 512 x 512 x 239 CT) runs on its thread; the model's arrival only compares

@@ -70,15 +70,6 @@ Cap frame (to one page, after its ``view``: the cross-section of each clip plane
             u32 N     cells (j * cells_u + i)
             u16 N     each cell's row of the structure table, padded to 4 bytes
 
-Image chunk (the image copy of ``image_feed``, announced by an ``image`` text frame with its
-``serial``, ``bytes`` and ``chunks``; sent one at a time between pose frames)::
-
-    0       4         magic b"PLPI"
-    4       u32       image serial
-    8       u32       total bytes
-    12      u32       this chunk's offset
-    16      u8        the bytes (at most IMAGE_CHUNK_BYTES)
-
 Pose frame (every simulation frame; latest only)::
 
     0       4         magic b"PLPP"
@@ -108,8 +99,6 @@ MODEL_MAGIC = b"PLPM"
 POSE_MAGIC = b"PLPP"
 STRUCTURES_MAGIC = b"PLPS"
 CAP_MAGIC = b"PLPC"
-IMAGE_MAGIC = b"PLPI"
-IMAGE_CHUNK_BYTES = 512 * 1024
 FRAME_FORMAT = 2
 SKIN_K = 4
 MAX_CLIP_PLANES = 3
@@ -130,7 +119,6 @@ _POSE_HEADER = struct.Struct("<4s3Id")
 _STRUCTURES_HEADER = struct.Struct("<4s4I")
 _CAP_HEADER = struct.Struct("<4s3I")
 _CAP_SECTION = struct.Struct("<5I9f")
-_IMAGE_HEADER = struct.Struct("<4s3I")
 
 
 class MessageRefused(ValueError):
@@ -385,27 +373,6 @@ def decode_cap_frame(frame: bytes) -> dict:
     if offset != len(frame):
         raise ValueError(f"cap frame: {len(frame) - offset} trailing bytes")
     return {"version": version, "caps": caps}
-
-
-def encode_image_chunks(serial: int, body: bytes, *, chunk: int = IMAGE_CHUNK_BYTES) -> tuple[bytes, ...]:
-    """The ``PLPI`` frames that carry ``body`` (layout in the module docstring)."""
-    return tuple(_IMAGE_HEADER.pack(IMAGE_MAGIC, int(serial), len(body), offset) + body[offset:offset + chunk]
-                 for offset in range(0, max(len(body), 1), chunk))
-
-
-def decode_image_chunks(frames) -> tuple[int, bytes]:
-    """Inverse of :func:`encode_image_chunks`: ``(serial, body)``; ValueError on a gap or a mix."""
-    parts, serial, total = {}, None, None
-    for frame in frames:
-        magic, this_serial, this_total, offset = _IMAGE_HEADER.unpack_from(frame)
-        if magic != IMAGE_MAGIC or serial not in (None, this_serial) or total not in (None, this_total):
-            raise ValueError("image chunks: bad magic, or chunks of two images")
-        serial, total = this_serial, this_total
-        parts[offset] = bytes(frame[_IMAGE_HEADER.size:])
-    body = b"".join(parts[offset] for offset in sorted(parts))
-    if total is None or len(body) != total:
-        raise ValueError("image chunks: incomplete")
-    return serial, body
 
 
 def encode_model_frame(model, *, k: int = SKIN_K) -> bytes:

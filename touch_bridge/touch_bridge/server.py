@@ -56,6 +56,8 @@ _THREE_DIR = "node_modules/three/build"
 _THREE_FILES = ("three.module.js", "three.core.js")
 _IMPORTMAP = re.compile(r"<script type=\"importmap\">(.*?)</script>", re.S)
 _LOOPBACK_NAMES = ("localhost",)
+#: How long the image copy's HTTP response may take to reach the page (a tablet on Wi-Fi) [s].
+IMAGE_SEND_TIMEOUT_S = 120.0
 
 
 def _is_loopback(host: str) -> bool:
@@ -108,7 +110,6 @@ class _Client:
         self.model: bytes | None = None
         self.pose: bytes | None = None
         self.frames: dict[bytes, bytes] = {}  # this client's own binary frames, latest per magic
-        self.bulk: deque[bytes] = deque()     # image chunks: one at a time, between pose frames
         self.texts: deque[str] = deque(maxlen=64)
         self.rate = rate
         self.tokens = 2.0 * rate
@@ -196,7 +197,7 @@ class TouchServer:
         self._pose_frame: bytes | None = None
         self._status_text: str | None = None
         self._image_text: str | None = None
-        self._image_chunks: tuple[bytes, ...] = ()  # the image copy's frames, for every client
+        self._image: tuple[str, bytes] | None = None  # (path, body) of the served image copy
         self._image_serial = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -281,17 +282,20 @@ class TouchServer:
         replaced (latest only, like poses)."""
         self._call(self._queue_frame, client_id, bytes(frame))
 
-    def set_image(self, body: bytes, meta: dict) -> int:
-        """Send an image volume to every client (now and later): an ``image`` text frame (``meta``,
-        its ``serial``, ``bytes`` and ``chunks``), then its bytes in ``PLPI`` frames of
-        ``protocol.IMAGE_CHUNK_BYTES``, one at a time between pose frames -- a 15 MB CT would
-        otherwise hold the poses back for its whole transfer.  Returns the image's serial."""
+    def set_image(self, body: bytes, meta: dict) -> str:
+        """Serve an image volume over HTTP and tell every client (now and later) with an ``image``
+        text frame (``meta``, its ``url`` and ``bytes``); returns the path it is served at.
+
+        Over HTTP, not the page's socket: the browser's network process takes the body in while
+        the page draws, and the poses keep their own connection (sent on the socket, 15 MB of a
+        CT would sit between pose frames)."""
         self._image_serial += 1
-        chunks = protocol.encode_image_chunks(self._image_serial, bytes(body))
-        text = protocol.encode_text("image", serial=self._image_serial, bytes=len(body), chunks=len(chunks), **meta)
-        self._image_text, self._image_chunks = text, chunks
-        self._call(self._fan_image, text, chunks)
-        return self._image_serial
+        path = f"/image/{self._image_serial}"
+        self._image = (path, bytes(body))
+        text = protocol.encode_text("image", url=path, bytes=len(body), **meta)
+        self._image_text = text
+        self._call(self._fan_text, text)
+        return path
 
     def send_poses(self, version: int, positions: np.ndarray, orientations: np.ndarray) -> None:
         """Send particle poses; each client gets only the latest (never blocks, never queues)."""
@@ -310,13 +314,6 @@ class TouchServer:
         text = protocol.encode_text("status", **status)
         self._status_text = text
         self._call(self._fan_text, text)
-
-    def _fan_image(self, text: str, chunks: tuple[bytes, ...]) -> None:
-        for client in list(self._clients.values()):
-            client.texts.append(text)
-            client.bulk.clear()  # an older image's rest is not wanted
-            client.bulk.extend(chunks)
-            client.wake.set()
 
     def _call(self, function, *args) -> None:
         loop = self._loop
@@ -491,6 +488,12 @@ class TouchServer:
         if ".." in decoded.split("/") or "\\" in decoded or "\0" in decoded or "//" in path:
             return self._refuse(403, "path traversal refused", websocket=False)
         entry = self._files.get(path)
+        image = self._image
+        if entry is None and image is not None and path == image[0]:
+            entry = (image[1], "application/octet-stream")
+            # websockets aborts a plain-HTTP connection close_timeout after handing the response
+            # over: a 15 MB body needs longer than the 0.3 s a WebSocket's close gets
+            connection.close_timeout = IMAGE_SEND_TIMEOUT_S
         if entry is None:
             return self._refuse(404, "not found", websocket=False)
         body, content_type = entry
@@ -528,7 +531,6 @@ class TouchServer:
             client.texts.append(self._status_text)
         if self._image_text is not None:
             client.texts.append(self._image_text)
-            client.bulk.extend(self._image_chunks)
         self._give_model(client, self._model_frames)
         client.pose = self._pose_frame
         client.wake.set()
@@ -586,12 +588,11 @@ class TouchServer:
                 await client.wake.wait()
                 client.wake.clear()
                 # texts, the model, then the latest pose and this client's own frames (structures,
-                # caps, image chunks: the page draws the model without them) in turns -- a slow
-                # page, whose pose slot is full again by the time a frame is out, still gets them
+                # caps: the page draws the model without them) in turns -- a slow page, whose pose
+                # slot is full again by the time a frame is out, still gets them
                 pose_last = False
-                while (client.model is not None or client.texts or client.pose is not None or client.frames
-                       or client.bulk):
-                    others = bool(client.frames or client.bulk)
+                while client.model is not None or client.texts or client.pose is not None or client.frames:
+                    others = bool(client.frames)
                     if client.texts:
                         await connection.send(client.texts.popleft())
                     elif client.model is not None:
@@ -602,11 +603,8 @@ class TouchServer:
                         await connection.send(frame)
                         self.stats["poses_sent"] += 1
                         pose_last = True
-                    elif client.frames:
-                        await connection.send(client.frames.pop(next(iter(client.frames))))
-                        pose_last = False
                     else:
-                        await connection.send(client.bulk.popleft())
+                        await connection.send(client.frames.pop(next(iter(client.frames))))
                         pose_last = False
         except ConnectionClosed:
             pass

@@ -16,7 +16,6 @@ const MODEL_MAGIC = 0x4d504c50; // "PLPM" read as little-endian u32
 const POSE_MAGIC = 0x50504c50;  // "PLPP"
 const STRUCTURES_MAGIC = 0x53504c50; // "PLPS"
 const CAP_MAGIC = 0x43504c50;   // "PLPC"
-const IMAGE_MAGIC = 0x49504c50; // "PLPI"
 const TAP_PX = 24;              // a pin within this many pixels of a tap is hit
 const CUT_STEP_PX = 3;          // stroke sampling on screen
 
@@ -414,7 +413,6 @@ function onBinary(buffer) {
   else if (magic === POSE_MAGIC) applyPoses(buffer);
   else if (magic === STRUCTURES_MAGIC) onStructures(buffer);
   else if (magic === CAP_MAGIC) { const caps = parseCaps(buffer); if (caps) clip.applyCaps(caps); }
-  else if (magic === IMAGE_MAGIC) slices.onChunk(buffer);
 }
 
 function send(message) {

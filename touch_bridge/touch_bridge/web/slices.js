@@ -1,8 +1,8 @@
 // The image beside the model: axial, coronal and sagittal slices in the model frame.
 //
-// The bridge sends a copy of the CT/MR the labels were drawn on (image_feed.py; at most 256
-// voxels a side, one byte a voxel, value = offset + scale * byte): an `image` text message, then
-// its bytes in "PLPI" chunks between the pose frames.  The page holds it as a 3-D texture; each slice is a quad through the
+// The bridge serves a copy of the CT/MR the labels were drawn on (image_feed.py; at most 256
+// voxels a side, one byte a voxel, value = offset + scale * byte) on its page server and
+// announces it with an `image` text message; the page fetches it.  The page holds it as a 3-D texture; each slice is a quad through the
 // image's box whose fragments look the texture up at their own model-frame position (so any
 // direction matrix is honoured), with window/level in the image's own units.  The mesh's
 // intersection with each shown slice is drawn on it, from the deformed surface (Surface.section),
@@ -41,7 +41,7 @@ function finiteArray(value, length) {
 
 /** Why an image message cannot be used, or null. */
 export function imageProblem(message) {
-  if (!Number.isInteger(message.serial) || !Number.isInteger(message.chunks) || message.chunks < 1) return 'bad serial';
+  if (typeof message.url !== 'string' || !message.url.startsWith('/image/')) return 'no image url';
   if (!Array.isArray(message.shape) || message.shape.length !== 3
       || !message.shape.every((n) => Number.isInteger(n) && n > 0 && n <= 1024)) return 'bad shape';
   if (!finiteArray(message.spacing, 3) || message.spacing.some((s) => s <= 0)) return 'bad spacing';
@@ -72,35 +72,31 @@ export class Slices {
     this.window = null;         // {level, width} in image units
     this.loads = 0;
     this.problem = '';
-    this.incoming = null;       // the image being received: {meta, voxels, received}
+    this.incoming = null;       // the image being fetched: {url, bytes}
     this._outlineAt = 0;
     this._outlineSerial = -1;
     this.insetCamera = new THREE.OrthographicCamera(-1, 1, 1, -1, -10, 10);
   }
 
-  /** The bridge's `image` message: its chunks follow. */
-  onMessage(message) {
+  /** The bridge's `image` message: fetch the copy and show it. */
+  async onMessage(message) {
     const problem = imageProblem(message);
-    if (problem) { this.problem = problem; this.incoming = null; console.warn(`image: ${problem}; not shown`); return; }
-    this.incoming = { meta: message, voxels: new Uint8Array(message.bytes), received: 0 };
-  }
-
-  /** A "PLPI" chunk: [magic, serial, total, offset] u32 then bytes. */
-  onChunk(buffer) {
-    const dv = new DataView(buffer), incoming = this.incoming;
-    if (!incoming || buffer.byteLength < 16) return;
-    const serial = dv.getUint32(4, true), total = dv.getUint32(8, true), offset = dv.getUint32(12, true);
-    const data = new Uint8Array(buffer, 16);
-    if (serial !== incoming.meta.serial || total !== incoming.voxels.length || offset + data.length > total) {
-      this.problem = 'chunk does not fit';
+    if (problem) { this.problem = problem; console.warn(`image: ${problem}; not shown`); return; }
+    this.incoming = { url: message.url, bytes: message.bytes };
+    let buffer;
+    try {
+      const response = await fetch(message.url, { credentials: 'same-origin' });
+      if (!response.ok) throw new Error(`HTTP ${response.status}`);
+      buffer = await response.arrayBuffer();
+    } catch (error) {
+      this.problem = `fetch failed: ${error.message}`;
+      console.warn('image:', this.problem);
       return;
-    }
-    incoming.voxels.set(data, offset);
-    incoming.received += data.length;
-    if (incoming.received === total) {
+    } finally {
       this.incoming = null;
-      this.load(incoming.meta, incoming.voxels);
     }
+    if (buffer.byteLength !== message.bytes) { this.problem = 'truncated'; console.warn('image: truncated'); return; }
+    this.load(message, new Uint8Array(buffer));
   }
 
   load(meta, voxels) {
@@ -291,6 +287,7 @@ export class Slices {
   state() {
     return {
       loaded: !!this.image, loads: this.loads, problem: this.problem, active: this.active, inset: this.inset,
+      fetching: this.incoming,
       window: this.window, meta: this.image ? this.image.meta : null,
       slices: this.slices.map((s) => ({ name: s.name, position: s.position, shown: s.shown, segments: s.segments })),
     };
