@@ -20,7 +20,7 @@ material               E, ``materials`` {label_7: 10 E}, nu 0.45       E per cel
 
 The raster: ``RASTER_PITCH_M`` apart out to ``RASTER_HALF_M`` around the wall's centre moved
 by ``RASTER_OFFSET_M`` along the wall (so no raster point lies on the inclusion's
-projection: the nearest four are 2.1 mm from it).  The map's *contrast* is its peak over its
+projection: the nearest is 1.8 mm from it).  The map's *contrast* is its peak over its
 median.  FE presses the map's peak point and the ``FE_CONTROLS`` raster points whose
 simulated stiffness ranks at the median (the median point and its neighbours in rank); FE's
 contrast is the peak's stiffness over the median of the controls'.  FE solves are cached on

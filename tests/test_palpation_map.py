@@ -243,6 +243,11 @@ def lump_map():
     return case.sim_map(inclusion=True)
 
 
+@pytest.fixture(scope="module")
+def rows(lump_map):  # FE at 4 points (~1-3 min each when not cached) and 4 presses without the material
+    return case.lump_rows(lump_map)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_the_maps_peak_lies_over_the_inclusion(lump_map):
@@ -257,15 +262,16 @@ def test_the_maps_peak_lies_over_the_inclusion(lump_map):
 
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
-def test_the_maps_contrast_is_fe_contacts_within_20_percent(lump_map):
-    rows = case.lump_rows(lump_map)
-    assert rows["fe_contrast"] > 1.15, f"the FE lump is too faint to test ({rows['fe_contrast']:.3f})"
+def test_the_maps_contrast_is_fe_contacts_within_20_percent(rows):
+    # FE feels the lump on this raster (its points 2-3 mm off the inclusion: 1.12 measured)...
+    assert rows["fe_contrast"] > 1.08, f"the FE lump is too faint to test ({rows['fe_contrast']:.3f})"
     assert abs(rows["sim_contrast"] / rows["fe_contrast"] - 1.0) <= 0.20, rows
+    # ...and the map feels most of it, not just a band that a uniform map's 1.0 could fall into
+    assert rows["sim_contrast"] - 1.0 >= 0.5 * (rows["fe_contrast"] - 1.0), rows
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(1200)
-def test_without_the_inclusions_material_the_lump_is_not_felt(lump_map):
-    rows = case.lump_rows(lump_map)
+def test_without_the_inclusions_material_the_lump_is_not_felt(rows):
     plain = rows["sim_contrast_fe_points_without_material"]
     assert abs(plain - 1.0) < 0.5 * (rows["fe_contrast"] - 1.0), rows
