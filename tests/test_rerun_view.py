@@ -297,13 +297,15 @@ def test_clicks_in_the_real_viewer_grab_and_move(model):
                     return
 
     try:
-        with browser_page(server.url, width=1200, height=700, touch=False) as page:
+        # a small viewport: egui counts a press and release as a click only within 0.8 s of frame
+        # time, and a software-rasterised 1200 x 700 frame took 0.8-1.1 s here (640 x 400: 0.2 s)
+        with browser_page(server.url, width=640, height=400, touch=False) as page:
             page.wait_for_function("() => window.__palpate_viewer.started || window.__palpate_viewer.error",
                                    timeout=120_000)
             assert page.evaluate("() => window.__palpate_viewer.error") is None
             time.sleep(5.0)  # the data arrives and the 3-D view renders (software WebGL)
-            click(page, 440, 370, 1)
-            click(page, 520, 330, 2)
+            click(page, 230, 210, 1)
+            click(page, 270, 190, 2)
     finally:
         server.stop()
         view.close()
