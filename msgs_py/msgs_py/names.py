@@ -44,6 +44,10 @@ KEYFRAME = "~/keyframe"
 #: The force every probe applies to the heart, ``geometry_msgs/WrenchStamped`` at the pose rate, one
 #: topic for all probes (``header.frame_id`` names the probe: ``msgs_py.probes.probe_force_frame``).
 PROBE_FORCE = "~/probe_force"
+#: Where the sim holds the heart as the body does (``visualization_msgs/MarkerArray``, latched; one
+#: SPHERE_LIST per anchor, conventions: ``msgs_py.anchors``); each anchor's reaction force is a
+#: pin's, on ``~/touch_force/<anchor id>``.
+ANCHORS = "~/anchors"
 
 
 def private_service(node_name: str, service: str, namespace: str = "/") -> str:
@@ -68,6 +72,11 @@ def touch_id_token(touch_id: str) -> str:
 def touch_force_topic(touch_id: str, node_name: str = SIM_NODE, namespace: str = "/") -> str:
     """Fully qualified force topic of one touch: ``/palpate_sim/touch_force/<token>``."""
     return f"{namespace.rstrip('/')}/{node_name}/{TOUCH_FORCE[2:]}/{touch_id_token(touch_id)}"
+
+
+def anchors_topic(node_name: str = SIM_NODE, namespace: str = "/") -> str:
+    """Fully qualified topic of the sim's anchors: ``/palpate_sim/anchors``."""
+    return f"{namespace.rstrip('/')}/{node_name}/{ANCHORS[2:]}"
 
 
 def probe_force_topic(node_name: str = SIM_NODE, namespace: str = "/") -> str:

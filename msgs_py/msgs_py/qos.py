@@ -63,3 +63,9 @@ PROBES = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
 PROBE_FORCE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=64,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
+
+#: ``/palpate_sim/anchors``: latched like the model, so a late joiner (a bridge, RViz) draws the
+#: anchors of the current model.
+ANCHORS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                     reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
