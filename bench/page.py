@@ -14,13 +14,17 @@ WebGL (SwiftShader), 800 x 600.
    against the page with one clip plane (and its cap), the axial slice (and its inset and
    outline) and two measurements shown, rounds alternating (A B A B) in one browser.
    Target (issue 21): at most 1.3x.
+   Beside it, the page's own main-thread work per frame (``frameParts``: the modules'
+   updates, the render call, the inset), to tell the page's JavaScript from the rasteriser.
 2. First model to the page: from the bridge having the model (``BridgeCore.set_model``) to the
-   page's first frame drawn with it; the page connected before.  Target: at most 1 s.
-3. The pose stream with and without the image: 60 Hz poses through the core to a WebSocket
-   client (the page's transport, no drawing) and to the page; with the image, the bridge
-   reads, shrinks and serves it during the window and the page fetches it.  Rate and p99
-   jitter (|period - 1/60 s|) at the client and at the page.  Target: within 10 % of the run
-   without.
+   page's first frame drawn with it; the page connected before, with no model yet.  Target: at
+   most 1 s.
+3. The pose stream beside the image: 60 Hz poses through the core to a WebSocket client (the
+   page's transport, no drawing) and to the page, in three kinds of run: without an image; with
+   the image loaded on the page (its slices hidden: the page draws the same); and while the
+   bridge reads, shrinks and serves it and the page fetches it (the one-off cost at a bridge's
+   start).  Rate and p99 jitter (|period - 1/60 s|) at the client and at the page.  Target:
+   within 10 % of the run without.
 
 Prints markdown tables; writes the JSON.
 """
@@ -139,12 +143,14 @@ def frame_stats(intervals_ms: list[float]) -> dict:
             "p90_ms": float(np.percentile(values, 90))}
 
 
-def page_intervals(page, seconds: float) -> list[float]:
-    page.evaluate("() => window.__palpate.frameIntervals()")  # drop what came before
+def page_window(page, seconds: float) -> tuple[list[float], list[list[float]]]:
+    """The frame periods [ms] and each frame's parts ([updates, render, inset] ms) over ``seconds``."""
     start = page.evaluate("() => window.__palpate.stats().frames")
     time.sleep(seconds)
     done = page.evaluate("() => window.__palpate.stats().frames")
-    return page.evaluate(f"() => window.__palpate.frameIntervals().slice(-{max(done - start, 1)})")
+    count = max(done - start, 1)
+    return page.evaluate(f"() => [window.__palpate.frameIntervals().slice(-{count}),"
+                         f" window.__palpate.frameParts().slice(-{count})]")
 
 
 def look_inside(page, model, on: bool) -> None:
@@ -168,65 +174,93 @@ def look_inside(page, model, on: bool) -> None:
 def bench_frames(browser, model, image: Path, seconds: float, rounds: int) -> dict:
     with PageBridge(model, image=str(image)) as bridge:
         page = open_page(browser, bridge.url)
-        wait_for(lambda: page.evaluate("() => window.__palpate.slices.state().loaded"), timeout=600,
-                 what=f"the image on the page (feed: {bridge.image.state}, {bridge.logged})")
+        try:
+            wait_for(lambda: page.evaluate("() => window.__palpate.slices.state().loaded"), timeout=600)
+        except TimeoutError:
+            raise TimeoutError(f"the image did not reach the page: feed {bridge.image.state} {bridge.logged}, page "
+                               f"{page.evaluate('() => window.__palpate.slices.state()')}") from None
         page.evaluate("() => window.__palpate.slices.show(2, false)")
         runs: dict[str, list] = {"plain": [], "clip + slice + 2 measurements": []}
+        parts: dict[str, list] = {label: [] for label in runs}
         with PoseStream(bridge):
             for _ in range(rounds):
                 for label, on in (("plain", False), ("clip + slice + 2 measurements", True)):
                     look_inside(page, model, on)
                     time.sleep(1.0)  # let the caps and outlines settle
-                    runs[label] += page_intervals(page, seconds)
+                    intervals, frame_parts = page_window(page, seconds)
+                    runs[label] += intervals
+                    parts[label] += frame_parts
         page.context.close()
-    out = {label: frame_stats(values) for label, values in runs.items()}
+    out = {label: {**frame_stats(values), "parts_p50_ms": np.median(np.asarray(parts[label]), axis=0).tolist()}
+           for label, values in runs.items()}
     out["ratio_p50"] = out["clip + slice + 2 measurements"]["p50_ms"] / out["plain"]["p50_ms"]
     out["ratio_mean"] = out["clip + slice + 2 measurements"]["mean_ms"] / out["plain"]["mean_ms"]
     return out
 
 
 def bench_first_model(browser, model, trials: int) -> dict:
-    from touch_bridge.synthetic import sphere_model
+    """From ``BridgeCore.set_model`` (the bridge has the model, as the node has it after decoding
+    ``/dual_model``) to the page's first frame drawn with it, the page connected and waiting, with
+    no model yet (as a page opened before the build ends)."""
+    from touch_bridge.bridge_core import BridgeCore
+    from touch_bridge.server import TouchServer
 
-    delays, builds = [], []
+    delays, arrivals, builds, draws = [], [], [], []
     for _ in range(trials):
-        placeholder = sphere_model(n_lat=6, n_lon=8, particles=20)  # the page is up and connected first
-        with PageBridge(placeholder) as bridge:
-            page = open_page(browser, bridge.url, structures=False)
+        core = BridgeCore(emit_touch=lambda event: None, emit_cut=lambda stroke: None, backend="numba")
+        with TouchServer(on_message=core.on_page_message, on_disconnect=core.on_page_disconnect) as server:
+            core.page = server
+            context = browser.new_context(viewport={"width": 800, "height": 600})
+            page = context.new_page()
+            page.goto(server.url)
+            page.wait_for_function("() => window.__palpate && window.__palpate.stats().connected"
+                                   " && window.__palpate.stats().frames > 10")
             handed = time.time()
-            bridge.core.set_model(model)
-            bridge.core.on_poses(model.version, model.particles, np.tile([0.0, 0.0, 0.0, 1.0], (model.n_particles, 1)))
+            core.set_model(model)
+            core.on_poses(model.version, model.particles, np.tile([0.0, 0.0, 0.0, 1.0], (model.n_particles, 1)))
             page.wait_for_function(f"() => window.__palpate.stats().modelVersion === {model.version}"
                                    " && window.__palpate.modelTimes().rendered > 0", timeout=60000)
             times = page.evaluate("() => window.__palpate.modelTimes()")
             delays.append(times["rendered"] / 1e3 - handed)
+            arrivals.append(times["received"] / 1e3 - handed)
             builds.append((times["built"] - times["received"]) / 1e3)
-            page.context.close()
+            draws.append((times["rendered"] - times["built"]) / 1e3)
+            context.close()
+        core.close()
     return {"trials": trials, "to_first_frame_s": delays, "median_s": float(np.median(delays)),
-            "build_on_page_median_s": float(np.median(builds))}
+            "to_page_median_s": float(np.median(arrivals)), "build_on_page_median_s": float(np.median(builds)),
+            "first_draw_median_s": float(np.median(draws))}
 
 
 def bench_stream(browser, model, image: Path, seconds: float, rounds: int) -> dict:
+    """Three kinds of run: no image; the image served and loaded on the page (its slices hidden,
+    so that the page draws the same); and the image read, shrunk, served and fetched inside the
+    window (the one-off cost at a bridge's start, reported beside)."""
     from touch_bridge.image_feed import ImageFeed
 
-    runs: dict[str, dict[str, list]] = {label: {"client": [], "page": []} for label in ("without image", "with image")}
+    labels = ("without image", "with the image loaded", "while the image loads")
+    runs: dict[str, dict[str, list]] = {label: {"client": [], "page": []} for label in labels}
     for _ in range(rounds):
-        for label in runs:
-            with PageBridge(model) as bridge:
+        for label in labels:
+            with PageBridge(model, image=str(image) if label == labels[1] else None) as bridge:
                 page = open_page(browser, bridge.url)
+                if label == labels[1]:
+                    wait_for(lambda: page.evaluate("() => window.__palpate.slices.state().loaded"), timeout=600,
+                             what="the image on the page")
+                    page.evaluate("() => window.__palpate.slices.show(2, false)")
                 page.evaluate("() => { window.__arrivals = []; window.__palpate.onPose(() =>"
                               " window.__arrivals.push(performance.now())); }")
                 with SocketClient(bridge.server.ws_url) as client, PoseStream(bridge):
                     time.sleep(1.0)
-                    if label == "with image":  # read, shrunk, served and fetched inside the window
+                    if label == labels[2]:
                         feed = ImageFeed(str(image), publish=bridge.server.set_image, log_error=print,
                                          log_info=lambda line: None).start()
                         feed.set_model(model)
                     time.sleep(seconds - 1.0)
-                    loaded_in_window = page.evaluate("() => window.__palpate.slices.state().loaded")
+                    on_page = page.evaluate("() => window.__palpate.slices.state().loaded")
                 arrivals = page.evaluate("() => window.__arrivals")
-                runs[label]["client"].append({**stream_stats(client.arrivals), "image_on_page": loaded_in_window})
-                runs[label]["page"].append({**stream_stats([t / 1e3 for t in arrivals]), "image_on_page": loaded_in_window})
+                runs[label]["client"].append({**stream_stats(client.arrivals), "image_on_page": on_page})
+                runs[label]["page"].append({**stream_stats([t / 1e3 for t in arrivals]), "image_on_page": on_page})
                 page.context.close()
     return runs
 
@@ -258,16 +292,19 @@ def main(argv: list[str] | None = None) -> int:
         results["stream"] = bench_stream(browser, model, image, args.seconds, args.rounds)
     results["machine"]["load_after"] = os.getloadavg()
     frames = results["frames"]
-    print("\n| page frame time, MM-WHS 1002 all labels, poses at 60 Hz | frames | p50 ms | mean ms | p90 ms |")
-    print("|---|---|---|---|---|")
+    print("\n| page frame time, MM-WHS 1002 all labels, poses at 60 Hz | frames | p50 ms | mean ms | p90 ms "
+          "| main thread p50 ms: updates / render call / inset |")
+    print("|---|---|---|---|---|---|")
     for label in ("plain", "clip + slice + 2 measurements"):
         f = frames[label]
-        print(f"| {label} | {f['frames']} | {f['p50_ms']:.1f} | {f['mean_ms']:.1f} | {f['p90_ms']:.1f} |")
-    print(f"| ratio (target <= 1.3) | | {frames['ratio_p50']:.2f} | {frames['ratio_mean']:.2f} | |")
+        print(f"| {label} | {f['frames']} | {f['p50_ms']:.1f} | {f['mean_ms']:.1f} | {f['p90_ms']:.1f} | "
+              f"{' / '.join(f'{part:.1f}' for part in f['parts_p50_ms'])} |")
+    print(f"| ratio (target <= 1.3) | | {frames['ratio_p50']:.2f} | {frames['ratio_mean']:.2f} | | |")
     first = results["first_model"]
     print(f"\nfirst model to the page's first frame: median {first['median_s']:.2f} s "
-          f"({', '.join(f'{d:.2f}' for d in first['to_first_frame_s'])}; the page's build "
-          f"{first['build_on_page_median_s']:.2f} s); target <= 1 s")
+          f"({', '.join(f'{d:.2f}' for d in first['to_first_frame_s'])}): to the page "
+          f"{first['to_page_median_s']:.2f} s (encode + send), its build {first['build_on_page_median_s']:.2f} s, "
+          f"its first draw {first['first_draw_median_s']:.2f} s; target <= 1 s")
     print("\n| pose stream at 60 Hz | at | rate Hz | period p50 ms | jitter p99 ms | image on the page in the window |")
     print("|---|---|---|---|---|---|")
     for label, where in results["stream"].items():

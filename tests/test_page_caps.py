@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 
 from browser_helpers import wait_for
 from naive_bridge import first_hits
-from page_models import INNER_R, OUTER_R, POOL, VESSEL, WALL, nested_ball
+from page_models import INNER_R, OUTER_R, POOL, VESSEL, VOXEL, WALL, nested_ball
 from touch_bridge import protocol
 from touch_bridge.bridge_core import BridgeCore
 from touch_bridge.camera import Camera
@@ -60,7 +61,7 @@ def test_structures_frame_round_trip(ball):
 # -- caps ------------------------------------------------------------------------------------------
 
 def test_cap_through_the_centre_shows_the_wall_ring_and_the_pool_disc(ball):
-    cap = cross_section(ball, [[0.0, 0.0, 1.0, 0.0]], 0)
+    cap = cross_section(ball, [[0.0, 0.0, 1.0, 0.0]], 0, step=VOXEL)  # cells of the voxels' size
     cell_area = np.linalg.norm(np.cross(cap.axis_u, cap.axis_v))
     rows = {s["label"]: i for i, s in enumerate(structure_table(ball))}
     pool = np.count_nonzero(cap.cell_structure == rows[POOL]) * cell_area
@@ -72,6 +73,17 @@ def test_cap_through_the_centre_shows_the_wall_ring_and_the_pool_disc(ball):
     centres = cap.origin + (i[:, None] + 0.5) * cap.axis_u + (j[:, None] + 0.5) * cap.axis_v
     np.testing.assert_allclose(centres[:, 2], 0.0, atol=1e-12)
     assert np.linalg.norm(centres, axis=1).max() < OUTER_R + 1e-3
+
+
+def test_the_default_cell_is_as_fine_as_the_surface(ball):
+    sections = Sections(ball)
+    corners = ball.vertices[ball.faces]
+    median_edge = float(np.median(np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2)))
+    assert sections.cell == pytest.approx(max(VOXEL, median_edge))
+    cap = sections.cross_section([[0.0, 0.0, 1.0, 0.0]], 0)
+    assert np.linalg.norm(cap.axis_u) == pytest.approx(sections.cell)
+    cell_area = sections.cell ** 2
+    assert len(cap.cells) * cell_area == pytest.approx(np.pi * OUTER_R ** 2, rel=0.2)
 
 
 def test_cap_corners_are_skinned_to_their_cells_particles(ball):
@@ -263,9 +275,24 @@ def test_a_view_gets_its_caps_and_a_gone_page_is_forgotten(core, ball):
     client, frame = core.sent.frames[-1]
     assert client == "c1"
     decoded = protocol.decode_cap_frame(frame)
-    assert decoded["version"] == ball.version and len(decoded["caps"][0]["cells"]) > 300
+    assert decoded["version"] == ball.version and len(decoded["caps"][0]["cells"]) > 50
     core.on_page_disconnect("c1")
     assert core.views.view("c1") is None
+
+
+def test_a_new_model_sends_its_caps_to_the_pages_with_planes(core, ball):
+    # the bridge hands the page the model before its own parts have it, so a page's view can
+    # come in while the bridge still holds the old model: the new model's caps must follow anyway
+    core.on_page_message("c1", protocol.parse_client_message(_view(clip=[[0, 0, 1, 0]])))
+    core.on_page_message("c2", protocol.parse_client_message(_view(hidden=[VESSEL])))
+    wait_for(lambda: core.sent.frames, timeout=10, what="the first cap frame")
+    newer = dataclasses.replace(ball, cut_history=[{"note": "another version"}])
+    assert newer.version != ball.version
+    core.set_model(newer)
+    wait_for(lambda: any(protocol.decode_cap_frame(frame)["version"] == newer.version
+                         for _, frame in core.sent.frames), timeout=10, what="the new model's caps")
+    assert {client for client, frame in core.sent.frames
+            if protocol.decode_cap_frame(frame)["version"] == newer.version} == {"c1"}
 
 
 def test_no_structure_sentinel_for_unlisted_labels(ball):

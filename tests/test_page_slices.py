@@ -110,7 +110,7 @@ def test_window_level_and_the_slider_change_the_slice(page, copy):
     assert np.abs(inset_pixels(page).astype(int) - narrow).mean() > 5
 
 
-def test_a_drag_in_the_inset_moves_the_slice(page):
+def test_a_drag_in_the_inset_moves_the_slice(page, model):
     rect = page.evaluate("() => window.__palpate.slices.insetRect()")
     start = state(page)["slices"][AXIAL]["position"]
     x, y = rect["x"] + rect["w"] / 2, rect["y"] + rect["h"] / 2
@@ -118,8 +118,11 @@ def test_a_drag_in_the_inset_moves_the_slice(page):
     page.mouse.down()
     page.mouse.move(x, y - 40, steps=4)  # up: towards +z (superior)
     page.mouse.up()
+    extent = state(page)["insetExtent"]  # the heart's box and a margin, within the scan's
     meta = state(page)["meta"]
-    extent = max(np.abs(np.asarray(meta["direction"]) @ (np.asarray(meta["shape"]) * meta["spacing"])))
+    scan = np.abs(np.asarray(meta["direction"]) @ (np.asarray(meta["shape"]) * meta["spacing"]))
+    heart = np.ptp(model.vertices, axis=0)
+    assert max(heart[:2]) <= extent <= max(scan[:2]) + 1e-6
     assert state(page)["slices"][AXIAL]["position"] - start == pytest.approx(40 * extent / rect["h"], rel=0.05)
 
 

@@ -175,12 +175,12 @@ class BridgeCore:
             old = self.mapper.model
             if old is not None and old.version == model.version:
                 return
+            if self.page is not None:  # first: the page's build overlaps the mapper's (its skinner)
+                self.page.send_model(model)
             self.mapper.set_model(model, end_touches=True)
             self.views.set_model(model)
             if self.view is not None:
                 self.view.set_model(model)
-            if self.page is not None:
-                self.page.send_model(model)
 
     def on_poses(self, version: int, positions: np.ndarray, orientations: np.ndarray, *,
                  step_ms: float | None = None) -> FrameCost | None:

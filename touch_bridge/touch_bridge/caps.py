@@ -4,7 +4,8 @@ The page clips the heart in its *rest* frame (the material's own coordinates), s
 moves and stretches with the tissue as it is pulled.  The surface alone is only the heart's
 outside -- the labels meet inside it without a surface between them -- so what the cut shows
 comes from the voxels: a grid of cells on the rest plane, each cell inside a kept voxel
-coloured by that voxel's structure, so a wall's thickness and the blood pool behind it show.
+coloured by that voxel's structure, so a wall's thickness and the blood pool behind it show (a
+cell as fine as the surface: its median edge, at least a voxel).
 Each grid corner is skinned to the particles of the cells around it (the voxels' map f, in
 equal shares), so the cap deforms with the particles as the surface does and its cells stay
 joined.
@@ -109,6 +110,12 @@ class Sections:
         self.index = _VoxelIndex(model)
         self.vertices = np.asarray(model.vertices, dtype=np.float64)
         self.faces = np.asarray(model.faces, dtype=np.int64)
+        corners = self.vertices[self.faces]
+        edges = np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2)
+        # As fine as the surface it caps: its median edge (MM-WHS 1002: 1.5 mm, not the 0.49 mm
+        # voxel -- 9x fewer cells, which the page skins and draws as it does the surface; at the
+        # voxel's size the cap cost the page as much as the heart itself)
+        self.cell = max(float(np.min(model.spacing)), float(np.median(edges)) if edges.size else 0.0)
 
     def caps(self, planes, *, step: float | None = None) -> list[CapSection]:
         """The cap of every plane, each clipped by the others."""
@@ -131,8 +138,9 @@ def cross_section(model, planes, plane: int, *, step: float | None = None) -> Ca
     plane : int
         Which of them to cap.
     step : float, optional
-        Cell size in metres (default: the smallest voxel size, grown so that neither side
-        has more than :data:`MAX_CELLS_PER_SIDE` cells).
+        Cell size in metres (default: the reduced surface's median edge, at least the smallest
+        voxel size; grown so that neither side has more than :data:`MAX_CELLS_PER_SIDE`
+        cells).
 
     Returns
     -------
@@ -171,7 +179,7 @@ def _cross_section(sections: Sections, planes, plane: int, step: float | None) -
     margin = float(spacing.max())
     low_u, high_u = u_of.min() - margin, u_of.max() + margin
     low_v, high_v = v_of.min() - margin, v_of.max() + margin
-    cell = float(spacing.min()) if step is None else float(step)
+    cell = sections.cell if step is None else float(step)
     if not cell > 0:
         raise ValueError(f"cross_section: step must be > 0, got {step}")
     cell = max(cell, (high_u - low_u) / MAX_CELLS_PER_SIDE, (high_v - low_v) / MAX_CELLS_PER_SIDE)

@@ -64,13 +64,18 @@ class PageViews:
 
     def set_model(self, model) -> None:
         """A new model version; the pages' views stay (a cut keeps the rest frame) until they
-        send new ones."""
+        send new ones, and each page with planes gets this model's caps unasked (its own
+        ``view`` after the new model may have reached the bridge before the model did)."""
         table = np.array([entry["label"] for entry in structure_table(model)], dtype=np.int64)
         with self._lock:
             self._model = model
             self._face_labels = table[face_structures(model)]
             self._sections = None
-            self._jobs.clear()
+            self._jobs = {client_id: (model, view.planes) for client_id, view in self._views.items()
+                          if len(view.planes) and self.send_to is not None}
+            if self._jobs:
+                self._start_worker()
+                self._lock.notify_all()
 
     def set_view(self, client_id: str, message: dict) -> PageView:
         """Apply a parsed ``view`` message of page ``client_id``.

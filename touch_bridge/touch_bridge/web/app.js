@@ -93,6 +93,7 @@ const slices = new Slices({
   scene, controls: document.getElementById('image-controls'), section: document.getElementById('image-section'),
   surface: () => (model ? model.surface : null), faceShown: (f) => structures.faceShown(f),
   colourOfFace: (f) => (structures.table[structures.faces[f]] || structures.table[0]).color,
+  heartBox: () => (model ? model.geometry.boundingBox : null),
 });
 
 function storageOrNull() {
@@ -259,6 +260,7 @@ function buildModel(buffer) {
   applyLook();
   if (first) fitView();
   measure.setModel(version, V, view.size * 0.03);
+  slices.fit(); // the slices span this heart's box (an image that came first spans the scan)
   if (clip.planes.length || structures.anyHidden()) sendView(); // the bridge makes this model's caps
   counters.models++;
   modelTimes.built = Date.now();
@@ -714,6 +716,7 @@ const xr = new XR({
 // -- frame loop --------------------------------------------------------------------------------
 const frameTimes = [];
 const frameIntervals = []; // the last frames' periods [ms]: what a frame costs (bench/page.py)
+const frameParts = [];     // per frame: [updates, render call, inset] on the main thread [ms]
 const frameListeners = []; // called each frame, before rendering (modules that follow the heart)
 
 function fps() {
@@ -743,15 +746,20 @@ function frame(now) {
   resize();
   xr.update(lastFrame ? Math.min((now - lastFrame) / 1000, 0.1) : 0);
   lastFrame = now;
+  const t0 = performance.now();
   if (model) {
     clip.update(model.surface);
     measure.update(model.surface, !renderer.xr.isPresenting);
   }
   slices.update(now);
   for (const listener of frameListeners) listener(now);
+  const t1 = performance.now();
   renderer.render(scene, camera);
   if (model && !modelTimes.rendered) modelTimes.rendered = Date.now();
+  const t2 = performance.now();
   if (!renderer.xr.isPresenting) slices.renderInset(renderer, canvas.clientWidth, canvas.clientHeight);
+  frameParts.push([t1 - t0, t2 - t1, performance.now() - t2]); // the page's own work per frame [ms]
+  if (frameParts.length > 600) frameParts.shift();
   counters.frames++;
   if (frameTimes.length) frameIntervals.push(now - frameTimes[frameTimes.length - 1]);
   if (frameIntervals.length > 600) frameIntervals.shift();
@@ -783,6 +791,7 @@ window.__palpate = {
   fitView,
   onPose: (listener) => poseListeners.push(listener),
   frameIntervals: () => [...frameIntervals],
+  frameParts: () => [...frameParts],
   modelTimes: () => ({ ...modelTimes }),
   lastError: () => lastError,
   // a raw text frame to the bridge, as a broken or hostile page would send it (bad-input tests)

@@ -11,6 +11,7 @@
 import * as THREE from 'three';
 
 export const AXES = ['sagittal', 'coronal', 'axial']; // normals along the model frame's x, y, z (LPS)
+const IN_PLANE = [[1, 2], [0, 2], [0, 1]]; // per slice: the model-frame axes of its quad's width and height
 const OUTLINE_PERIOD_MS = 100; // the outlines follow the deforming heart at most this often
 const INSET_FRACTION = 0.34;   // the inset's side, of the view's smaller side
 
@@ -56,9 +57,11 @@ export function imageProblem(message) {
 export class Slices {
   /**
    * @param {object} o scene; controls (HTMLElement); section (the panel section to unhide);
-   *   surface() -> Surface or null; faceShown(f) -> bool; colourOfFace(f) -> [r, g, b] (0-255)
+   *   surface() -> Surface or null; faceShown(f) -> bool; colourOfFace(f) -> [r, g, b] (0-255);
+   *   heartBox() -> Box3 of the model (the slices are drawn across it, not the whole scan)
    */
-  constructor({ scene, controls, section, surface, faceShown, colourOfFace }) {
+  constructor({ scene, controls, section, surface, faceShown, colourOfFace, heartBox }) {
+    this.heartBox = heartBox;
     this.scene = scene;
     this.controls = controls;
     this.section = section;
@@ -123,17 +126,15 @@ export class Slices {
     }
     this.image = { meta, voxels, texture, worldToIndex, worldToTexture, box };
     this.window = { level: meta.offset + meta.scale * 127.5, width: meta.scale * 255 };
-    const centre = box.getCenter(new THREE.Vector3()), size = box.getSize(new THREE.Vector3());
+    const centre = this.drawnBox(box).getCenter(new THREE.Vector3());
     this.slices = AXES.map((name, axis) => {
       const material = new THREE.ShaderMaterial({
         uniforms: { volume: { value: texture }, worldToTexture: { value: worldToTexture }, low: { value: 0 }, high: { value: 1 } },
         vertexShader: VERTEX, fragmentShader: FRAGMENT, side: THREE.DoubleSide });
       const quad = new THREE.Mesh(new THREE.PlaneGeometry(1, 1), material);
       // PlaneGeometry lies in its xy plane: turn it so that its normal is this slice's axis
-      if (axis === 0) { quad.rotation.set(0, Math.PI / 2, Math.PI / 2); quad.scale.set(size.y, size.z, 1); }
-      else if (axis === 1) { quad.rotation.set(Math.PI / 2, 0, 0); quad.scale.set(size.x, size.z, 1); }
-      else quad.scale.set(size.x, size.y, 1);
-      quad.position.copy(centre);
+      if (axis === 0) quad.rotation.set(0, Math.PI / 2, Math.PI / 2);
+      else if (axis === 1) quad.rotation.set(Math.PI / 2, 0, 0);
       quad.layers.enable(1 + axis);
       quad.frustumCulled = false;
       const outline = new THREE.LineSegments(new THREE.BufferGeometry(),
@@ -148,7 +149,31 @@ export class Slices {
     this.loads++;
     this.problem = '';
     this.renderControls();
+    this.fit();
+  }
+
+  /** Size the slices to the drawn box (at load, and for each model: the image may come first). */
+  fit() {
+    if (!this.image) return;
+    // A scan's box is far wider than the heart (MM-WHS: 250 mm against 120 mm): each slice is drawn
+    // across the heart's box and a margin, the part anyone looks at, at a fraction of the fragments
+    const shown = this.drawnBox(this.image.box);
+    const centre = shown.getCenter(new THREE.Vector3()), size = shown.getSize(new THREE.Vector3());
+    for (const slice of this.slices) {
+      const [u, v] = IN_PLANE[slice.axis];
+      slice.quad.scale.set(size.getComponent(u), size.getComponent(v), 1);
+      slice.quad.position.copy(centre);
+    }
     this.place();
+  }
+
+  /** The part of the image's box the slices cover: the heart's box grown by half, within the image. */
+  drawnBox(box) {
+    const heart = this.heartBox();
+    if (!heart || heart.isEmpty()) return box.clone();
+    const grown = heart.clone().expandByVector(heart.getSize(new THREE.Vector3()).multiplyScalar(0.25));
+    const shown = grown.intersect(box);
+    return shown.isEmpty() ? box.clone() : shown;
   }
 
   drop() {
@@ -254,10 +279,9 @@ export class Slices {
   renderInset(renderer, width, height) {
     const rect = this.insetRect(width, height);
     if (!rect) return;
-    const slice = this.slices[this.active], box = this.image.box;
-    const size = box.getSize(new THREE.Vector3()), centre = box.getCenter(new THREE.Vector3());
-    const [u, v] = [[1, 2], [0, 2], [0, 1]][slice.axis];
-    const half = 0.5 * Math.max(size.getComponent(u), size.getComponent(v));
+    const slice = this.slices[this.active];
+    const centre = this.drawnBox(this.image.box).getCenter(new THREE.Vector3());
+    const half = 0.5 * this.insetExtent();
     const camera = this.insetCamera;
     camera.left = -half; camera.right = half; camera.top = half; camera.bottom = -half;
     const eye = centre.clone().setComponent(slice.axis, slice.position);
@@ -280,8 +304,16 @@ export class Slices {
   dragInset(dy, rectHeight) {
     const slice = this.slices[this.active];
     if (!slice) return;
-    const size = this.image.box.getSize(new THREE.Vector3());
-    this.set(this.active, slice.position - dy * Math.max(...size.toArray()) / rectHeight);
+    this.set(this.active, slice.position - dy * this.insetExtent() / rectHeight);
+  }
+
+  /** The model-frame size [m] the inset's side spans (its square around the drawn box). */
+  insetExtent() {
+    const slice = this.slices[this.active];
+    if (!slice) return 0;
+    const size = this.drawnBox(this.image.box).getSize(new THREE.Vector3());
+    const [u, v] = IN_PLANE[slice.axis];
+    return Math.max(size.getComponent(u), size.getComponent(v));
   }
 
   state() {
@@ -289,6 +321,7 @@ export class Slices {
       loaded: !!this.image, loads: this.loads, problem: this.problem, active: this.active, inset: this.inset,
       fetching: this.incoming,
       window: this.window, meta: this.image ? this.image.meta : null,
+      insetExtent: this.image ? this.insetExtent() : 0,
       slices: this.slices.map((s) => ({ name: s.name, position: s.position, shown: s.shown, segments: s.segments })),
     };
   }
