@@ -30,6 +30,9 @@ palpate_sim:
     solver.touch_compliance: 0.00001         # [s^2] use_compliances only: touch links, 0 = hard, 0..10
     solver.touch_particles: 4                # particles a touch is tied to when touch_radius is 0, 1..64
     solver.touch_radius: 0.0                 # [m] > 0: a touch grabs the material within this radius, 0..1
+    solver.anchor: auto                      # auto = held by the vessels' cut ends, else the open base
+                                             # (pins anchor0, ...); tether = every particle tied softly;
+                                             # none = floats (the paper's model)
     solver.tether: false                     # tie every particle to its rest position
     solver.tether_compliance: 0.01           # [s^2] tether compliance, (0, 1e6]
     solver.gravity: [0.0, 0.0, 0.0]          # [m/s^2] in the model frame

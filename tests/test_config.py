@@ -18,8 +18,10 @@ def _parameters(name: str, node: str) -> dict:
 
 
 def test_sim_yaml_solver_values_are_the_solver_defaults():
+    from dual_model_sim.sim_node import NODE_SOLVER_DEFAULTS
+
     values = _parameters("sim.yaml", "palpate_sim")
-    defaults = SolverParams()
+    defaults = SolverParams(**NODE_SOLVER_DEFAULTS)  # the node's: it anchors the heart (the library floats)
     for field in dataclasses.fields(SolverParams):
         if field.name == "materials":
             continue  # not one parameter: materials.<key>.youngs_modulus, one per structure

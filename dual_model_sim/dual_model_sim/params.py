@@ -85,6 +85,11 @@ PARAMETER_SPECS: dict[str, ParameterSpec] = {
         "1", 0.0, 0.49, "Poisson's ratio of the material (default 0.45: soft tissue is nearly "
         "incompressible); a volumetric term per shape-matching group resists volume change "
         "(not used with use_compliances)"),
+    "anchor": ParameterSpec(
+        "auto|tether|none", None, None, "where the heart is held: 'auto' = as the body holds it, by the vessels' cut "
+        "ends or else the open base (dual_model_sim.anchors; the anchors are pins 'anchor0', ...); "
+        "'tether' = every particle softly tied to its rest position (as tether: true); 'none' = "
+        "nothing (the paper's model floats)"),
     "tether": ParameterSpec(
         "bool", None, None, "tie every particle to its rest position with a soft spring"),
     "tether_compliance": ParameterSpec(
@@ -136,6 +141,7 @@ class SolverParams:
     touch_compliance: float = _spec_field("touch_compliance", default=1e-5)
     touch_particles: int = _spec_field("touch_particles", default=4)
     touch_radius: float = _spec_field("touch_radius", default=0.0)
+    anchor: str = _spec_field("anchor", default="none")
     tether: bool = _spec_field("tether", default=False)
     tether_compliance: float = _spec_field("tether_compliance", default=1e-2)
     gravity: tuple[float, float, float] = _spec_field("gravity", default=(0.0, 0.0, 0.0))
@@ -165,6 +171,8 @@ class SolverParams:
 
 _INTS = ("substeps", "iterations", "rotation_iterations", "touch_particles")
 _BOOLS = ("tether", "use_compliances")
+#: Fields that take one of a few words.
+CHOICES = {"anchor": ("auto", "tether", "none")}
 
 
 def validate(params: SolverParams) -> list[str]:
@@ -180,6 +188,10 @@ def validate(params: SolverParams) -> list[str]:
         spec = PARAMETER_SPECS[name]
         if name == "materials":
             problems.extend(_materials_problems(value, spec))
+            continue
+        if name in CHOICES:
+            if value not in CHOICES[name]:
+                problems.append(f"{name} must be one of {', '.join(CHOICES[name])}, got {value!r}")
             continue
         if name in _BOOLS:
             if not isinstance(value, bool):

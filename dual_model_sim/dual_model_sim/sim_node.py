@@ -33,6 +33,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Callable
 
+import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import WrenchStamped
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
@@ -49,6 +50,7 @@ from dual_model_sim.params import SolverParams
 from dual_model_sim.session import Frame, PinsFile, SimSession, StepPacer
 from dual_model_sim.solver import Simulation, warm_up
 from msgs_py import codecs, diagnostics, names, probes, qos
+from msgs_py.anchors import AnchorMarker, anchors_to_msg
 from msgs_py.diagnostics import BadInputLog, Level
 from msgs_py.model_file import DualModel
 from msgs_py.node_params import parameter_descriptor as _descriptor
@@ -65,6 +67,12 @@ _DOUBLE, _INT, _STRING, _BOOL = (ParameterType.PARAMETER_DOUBLE, ParameterType.P
                                  ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_BOOL)
 
 
+#: Where the node's defaults differ from the library's ``SolverParams()``: the node holds the
+#: heart as the body does (a user's first pull deforms it); the library's Simulation floats, as
+#: the paper's model does, unless asked.
+NODE_SOLVER_DEFAULTS = {"anchor": "auto"}
+
+
 def solver_parameter_specs() -> list[tuple[str, Any, ParameterDescriptor]]:
     """(ROS name, default, descriptor) for every ``SolverParams`` field.
 
@@ -72,12 +80,16 @@ def solver_parameter_specs() -> list[tuple[str, Any, ParameterDescriptor]]:
     solver parameter is documented; ``params.validate`` remains the full check (open
     bounds, integer types), wired to the set-parameters callback.
     """
-    defaults = SolverParams()
+    defaults = SolverParams(**NODE_SOLVER_DEFAULTS)
     specs = []
     for field in dataclasses.fields(SolverParams):
         default = getattr(defaults, field.name)
         spec = solver_params.PARAMETER_SPECS[field.name]
         description = f"{spec.description} [{spec.unit}]"
+        if isinstance(default, str):
+            specs.append((SOLVER_PREFIX + field.name, default, _descriptor(
+                description, _STRING, constraints=" or ".join(solver_params.CHOICES[field.name]))))
+            continue
         if isinstance(default, bool):
             kind = _BOOL
         elif isinstance(default, int):
@@ -234,6 +246,7 @@ class SimNode(Node):
         self.create_subscription(InteractiveMarkerFeedback, names.TOUCH, self._on_touch, qos.TOUCH)
         self.create_subscription(MarkerArray, names.PROBES, self._on_probes, qos.PROBES)
         self._probe_force_pub = self.create_publisher(WrenchStamped, names.PROBE_FORCE, qos.PROBE_FORCE)
+        self._anchors_pub = self.create_publisher(MarkerArray, names.ANCHORS, qos.ANCHORS)
         self._probes_live: set[str] = set()
         self.create_service(Trigger, names.CLEAR_PINS, self._handle_clear_pins)
         self.create_service(Trigger, names.RESET, self._handle_reset)
@@ -412,7 +425,21 @@ class SimNode(Node):
         self._publish_forces(stamp)
         self._publish_probe_forces(stamp)
         self._publish_keyframe(frame)
+        if any(call and call[0] in ("model", "params") for call in frame.applied):
+            self._publish_anchors(frame.version, stamp)
         self.session.record_frame(start, time.perf_counter())
+
+    def _publish_anchors(self, version: int, stamp: Any) -> None:
+        """The anchors of the model now in use, after a new model or new parameters (latched)."""
+        sim = self.session.simulation
+        if not hasattr(sim, "anchors"):  # a stand-in simulation (tests) has none
+            return
+        reasons = sim.anchor_reasons()
+        rest = np.asarray(sim.model.particles, dtype=np.float64)
+        self._anchors_pub.publish(anchors_to_msg(version, [
+            AnchorMarker(anchor_id, rest[state.particles], reasons.get(anchor_id, "anchored"))
+            for anchor_id, state in sorted(sim.anchors.items(), key=lambda item: int(item[0][len("anchor"):]))],
+            stamp=stamp, frame_id=self._frame_id))
 
     def _publish_keyframe(self, frame: Frame) -> None:
         if self._keyframes is None or not self._keyframes.due(new_model=keyframes.makes_model(frame.applied)):

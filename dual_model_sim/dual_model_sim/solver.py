@@ -48,6 +48,7 @@ from scipy import sparse
 from msgs_py.model_file import DualModel
 
 from . import kernels, materials, threads as _threads
+from .anchors import Anchor, find_anchors, is_anchor_id
 from .contact import ProbeSet
 from .groups import (DENSITY_KG_M3, SHAPE_CALIBRATION, _voxel_offsets, build_groups, group_extents,  # noqa: F401
                      group_moduli, particle_mass_and_moments, particle_order, rigid_shape_error,
@@ -194,6 +195,8 @@ class Simulation:
         self._strain = np.zeros(n)  # e_i at the last iteration (the Poisson term's damping)
         self._volume_shape: tuple[np.ndarray, np.ndarray] | None = None  # (u, base): volume_offsets
         self._apply_material(params)
+        self._found_anchors: list[Anchor] | None = None  # find_anchors(model), once
+        self._install_anchors(params.anchor)
         self.time_s = 0.0
         self.steps = 0
         self.diverged_steps = 0
@@ -260,8 +263,36 @@ class Simulation:
 
     @property
     def pins(self) -> dict[str, TouchState]:
-        """Pins, id -> state (``anchor_rest`` and ``target`` re-create one on another model)."""
-        return {key: t for key, t in self._touches.items() if t.pinned}
+        """Pins, id -> state (``anchor_rest`` and ``target`` re-create one on another model); the
+        anchors are not among them (:attr:`anchors`)."""
+        return {key: t for key, t in self._touches.items() if t.pinned and not is_anchor_id(key)}
+
+    @property
+    def anchors(self) -> dict[str, TouchState]:
+        """The anchors of ``params.anchor`` ``"auto"``, id (``anchor0``, ...) -> state: pins the rule
+        of :mod:`dual_model_sim.anchors` placed, each holding its particles at their rest positions."""
+        return {key: t for key, t in self._touches.items() if is_anchor_id(key)}
+
+    def anchor_reasons(self) -> dict[str, str]:
+        """Anchor id -> what the rule found there (``"cut end at the image's border (+k), 158 mm²"``)."""
+        found = self._found_anchors or []
+        return {f"anchor{n}": a.why for n, a in enumerate(found) if f"anchor{n}" in self._touches}
+
+    def _install_anchors(self, mode: str) -> None:
+        """Replace the anchors by those of ``mode`` (``"auto"``: the rule's; otherwise none)."""
+        for key in [k for k in self._touches if is_anchor_id(k)]:
+            del self._touches[key]
+        if mode == "auto":
+            if self._found_anchors is None:
+                self._found_anchors = find_anchors(self.model)
+            for n, anchor in enumerate(self._found_anchors):
+                rest = self._rest_model[anchor.particles]
+                centre = rest.mean(axis=0)
+                self._touches[f"anchor{n}"] = TouchState(
+                    touch_id=f"anchor{n}", particles=anchor.particles.astype(np.int32),
+                    offsets=np.zeros((len(rest), 3)), anchor_rest=centre, target=centre.copy(),
+                    active=False, pinned=True, goals=rest - centre)
+        self._links_dirty = True
 
     def set_state(self, positions: np.ndarray, orientations: np.ndarray, *,
                   velocities: np.ndarray | None = None,
@@ -340,7 +371,7 @@ class Simulation:
         self.steps, self.time_s, self.diverged_steps = snapshot.steps, snapshot.time_s, snapshot.diverged_steps
 
     def reset(self) -> None:
-        """Back to the rest pose at rest; touches and pins are released."""
+        """Back to the rest pose at rest; touches and pins are released (the anchors stay)."""
         self._x[:] = self._rest
         self._v[:] = 0.0
         self._q[:] = 0.0
@@ -350,7 +381,7 @@ class Simulation:
         self._strain[:] = 0.0
         self._touches.clear()
         self._probe_set.clear()
-        self._links_dirty = True
+        self._install_anchors(self._params.anchor)
 
     def set_params(self, params: SolverParams) -> None:
         """Use ``params`` from the next step (``ValueError`` if invalid, or if its material
@@ -358,7 +389,9 @@ class Simulation:
         Touches keep the particles they grabbed."""
         _check_params(params)
         self._apply_material(params)
-        self._params = params
+        previous, self._params = self._params, params
+        if params.anchor != previous.anchor:
+            self._install_anchors(params.anchor)
 
     @property
     def group_stiffness(self) -> np.ndarray:
@@ -470,7 +503,7 @@ class Simulation:
         radius 0.  Beginning a pinned touch that has ended grabs that pin again (its links and
         target are kept; ``point`` is ignored).
         """
-        touch_id = _check_id(touch_id)
+        touch_id = _check_user_id(touch_id)
         p = _finite_array(point, (3,), "touch point")
         existing = self._touches.get(touch_id)
         if existing is not None:
@@ -526,7 +559,7 @@ class Simulation:
 
     def touch_move(self, touch_id: str, target: np.ndarray) -> None:
         """Move the virtual particle of an active touch to ``target`` (3,), metres."""
-        touch_id = _check_id(touch_id)
+        touch_id = _check_user_id(touch_id)
         t = _finite_array(target, (3,), "touch target")
         state = self._touches.get(touch_id)
         if state is None or not state.active:
@@ -536,7 +569,7 @@ class Simulation:
 
     def touch_end(self, touch_id: str) -> None:
         """End a touch: its virtual particle goes, unless pinned (then it stays as a pin)."""
-        touch_id = _check_id(touch_id)
+        touch_id = _check_user_id(touch_id)
         state = self._touches.get(touch_id)
         if state is None or not state.active:
             raise ValueError(f"end of unknown touch {touch_id!r}")
@@ -547,7 +580,7 @@ class Simulation:
 
     def pin(self, touch_id: str) -> None:
         """Pin a touch: its virtual particle stays at its target after the touch ends."""
-        touch_id = _check_id(touch_id)
+        touch_id = _check_user_id(touch_id)
         state = self._touches.get(touch_id)
         if state is None:
             raise ValueError(f"pin of unknown touch {touch_id!r}")
@@ -555,7 +588,7 @@ class Simulation:
 
     def unpin(self, touch_id: str) -> None:
         """Release a pin (a touch still down keeps acting until it ends)."""
-        touch_id = _check_id(touch_id)
+        touch_id = _check_user_id(touch_id)
         state = self._touches.get(touch_id)
         if state is None or not state.pinned:
             raise ValueError(f"unpin of touch {touch_id!r} that is not pinned")
@@ -565,11 +598,11 @@ class Simulation:
             self._links_dirty = True
 
     def clear_pins(self) -> int:
-        """Release every pin; returns how many. Touches still down keep acting."""
+        """Release every pin; returns how many. Touches still down keep acting; the anchors stay."""
         count = 0
         for key in list(self._touches):
             state = self._touches[key]
-            if state.pinned:
+            if state.pinned and not is_anchor_id(key):
                 count += 1
                 state.pinned = False
                 if not state.active:
@@ -709,7 +742,8 @@ class Simulation:
             gravity=np.asarray(prm.gravity, dtype=np.float64), h=h, substeps=prm.substeps,
             iterations=prm.iterations, rotation_iterations=prm.rotation_iterations,
             inertia_weight=1.0 / (h * h),
-            tether_weight=1.0 / max(prm.tether_compliance, MIN_COMPLIANCE) if prm.tether else 0.0,
+            tether_weight=(1.0 / max(prm.tether_compliance, MIN_COMPLIANCE)
+                           if prm.tether or prm.anchor == "tether" else 0.0),
             decay=math.exp(-prm.damping * h), max_speed=float(prm.max_speed),
             max_angular_speed=float(prm.max_angular_speed))
         volume = self._volume_term
@@ -789,6 +823,14 @@ def _check_params(params: SolverParams) -> None:
     problems = validate(params)
     if problems:
         raise ValueError("invalid solver parameters: " + "; ".join(problems))
+
+
+def _check_user_id(touch_id: str) -> str:
+    """``_check_id``, and not an anchor's id (anchors are the rule's, not a touch's)."""
+    touch_id = _check_id(touch_id)
+    if is_anchor_id(touch_id):
+        raise ValueError(f"touch id {touch_id!r} is reserved for the anchors (anchor + digits)")
+    return touch_id
 
 
 def _check_id(touch_id: str) -> str:

@@ -31,11 +31,10 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from .codecs import NonFiniteError
 from .names import DEFAULT_FRAME_ID
+from .values import ANCHOR_PREFIX, is_anchor_id
 
 __all__ = ["ANCHOR_COLOUR", "ANCHOR_PREFIX", "AnchorMarker", "anchors_from_msg", "anchors_to_msg", "is_anchor_id"]
 
-#: Touch ids of anchors: ``anchor0``, ``anchor1``, ... (a user's touch may not take one).
-ANCHOR_PREFIX = "anchor"
 #: The markers' colour (r, g, b, a).
 ANCHOR_COLOUR = (0.55, 0.6, 0.68, 1.0)
 _NS = "anchors/"
@@ -48,12 +47,6 @@ class AnchorMarker:
     anchor_id: str
     points: np.ndarray  # (n, 3) float64, metres, model frame
     why: str
-
-
-def is_anchor_id(touch_id: str) -> bool:
-    """Whether ``touch_id`` is an anchor's (``anchor`` + digits)."""
-    rest = touch_id[len(ANCHOR_PREFIX):] if touch_id.startswith(ANCHOR_PREFIX) else ""
-    return rest.isascii() and rest.isdigit()
 
 
 def anchors_to_msg(version: int, anchors: Sequence[AnchorMarker], *, stamp: Time | None = None,

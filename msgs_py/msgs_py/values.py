@@ -220,3 +220,13 @@ def load_stroke(path: str | Path) -> Stroke:
     if "eye" in data:
         return Stroke.from_eye(data["points"], data["eye"])
     raise ValueError(f"stroke: '{path}' has no 'directions' and no 'eye'")
+
+
+#: Touch ids of the sim's anchors: ``anchor0``, ``anchor1``, ... (reserved: no user touch takes one).
+ANCHOR_PREFIX = "anchor"
+
+
+def is_anchor_id(touch_id: str) -> bool:
+    """Whether ``touch_id`` is an anchor's (``anchor`` + digits)."""
+    rest = touch_id[len(ANCHOR_PREFIX):] if touch_id.startswith(ANCHOR_PREFIX) else ""
+    return rest.isascii() and rest.isdigit()

@@ -1,0 +1,157 @@
+"""Where the body holds the heart: the anchors of ``SolverParams.anchor = "auto"``.
+
+In the chest the heart hangs from its great vessels and veins, and a segmentation keeps only
+their first centimetres: each vessel ends where the segmentation was cropped, at the image's
+border or where the annotator stopped.  Those cut ends are where the rest of the body held the
+heart, so they are where the model is held.  A structure segmented without its vessels (a
+ventricle's myocardium alone) has no cut end; it is held by its open base, where it met the
+rest of the heart.
+
+The rule (``find_anchors``), on the model's own voxels (the grid the labels came on):
+
+1. **Cut ends.**  On each of the six sides of the grid (``-i``, ``+i``, ``-j``, ...):
+
+   - *the image's border*: the labels reach the grid's first or last slice; the voxels within
+     :data:`CUT_DEPTH_M` of it are a cut face (an annotator often stops a slice or two short);
+   - *where the labels stop*: the labels' last slice on that side, when the tissue goes on
+     straight below it (a crop: the cross-section :data:`GROWTH_DEPTH_M` further in is at most
+     :data:`MAX_GROWTH` times the largest within :data:`CUT_DEPTH_M` of that slice; a rounded
+     end -- an apex, the dome of an atrium -- grows much faster than that, 3-5x for a radius
+     of 20-40 mm); the voxels within :data:`CUT_DEPTH_M` of that slice are the cut face.
+
+   Each 26-connected piece of a cut face with at least :data:`MIN_CUT_AREA_M2` of area (a
+   vessel 5 mm across) is one anchor, holding every particle that owns one of its voxels.
+
+2. **The open base**, where no cut end is found: along the voxels' first principal axis (the
+   long axis), the end whose :data:`OPENING_SLAB_M` slab, seen along the axis, encloses the larger
+   hole (a ventricle's base is a ring around its opening, its apex a closed cap); where neither
+   end is open (a closed shape), the end whose slab holds more voxels.  The particles whose rest
+   positions lie in that slab are one anchor.
+
+An anchor holds each of its particles' centres at its rest position, as a pin does (the same
+links and stiffness); its reaction force is a pin's (``Simulation.forces``).  What it found on
+the project's volumes is in docs/simulation.md, "Anchors".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from msgs_py.values import ANCHOR_PREFIX, is_anchor_id  # noqa: F401 - the anchors' touch ids
+
+from .params import CHOICES
+
+__all__ = ["ANCHOR_MODES", "ANCHOR_PREFIX", "is_anchor_id", "BASE_SLAB_M", "CUT_DEPTH_M", "GROWTH_DEPTH_M", "MAX_GROWTH", "MIN_CUT_AREA_M2",
+           "Anchor", "find_anchors"]
+
+#: ``SolverParams.anchor``: the rule above; every particle softly tied to its rest position
+#: (the tether); nothing (the paper's model floats).
+ANCHOR_MODES = CHOICES["anchor"]
+#: A cut face where the labels stop: the voxels within this of their last slice [m].
+CUT_DEPTH_M = 1.5e-3
+#: How far in the cross-section is compared with the cut face's [m].
+GROWTH_DEPTH_M = 3e-3
+#: A crop's cross-section grows at most this much over ``GROWTH_DEPTH_M``; a rounded end more.
+MAX_GROWTH = 1.3
+#: Smallest cut end [m²]: a vessel about 5 mm across.
+MIN_CUT_AREA_M2 = 20e-6
+#: The open base: the slab this thick at the wide end of the long axis [m].
+BASE_SLAB_M = 8e-3
+#: An end's opening is looked for in a slab this thick (a base's rim is oblique to the long axis).
+OPENING_SLAB_M = 16e-3
+_SIDES = ("-i", "+i", "-j", "+j", "-k", "+k")
+
+
+@dataclass(frozen=True)
+class Anchor:
+    """A set of particles held at their rest positions."""
+
+    particles: np.ndarray  # (n,) int32, model order, ascending
+    why: str               # what the rule found there, for people
+
+
+def find_anchors(model) -> list[Anchor]:
+    """The anchors of ``model`` by the module's rule (cut ends, else the open base)."""
+    voxels = np.asarray(model.voxels, dtype=np.int64)
+    if not len(voxels):
+        return []
+    anchors = _cut_ends(model, voxels)
+    return anchors if anchors else _open_base(model, voxels)
+
+
+def _cut_ends(model, voxels: np.ndarray) -> list[Anchor]:
+    shape = np.asarray(model.shape, dtype=np.int64)
+    spacing = np.asarray(model.spacing, dtype=np.float64)
+    low, high = voxels.min(axis=0), voxels.max(axis=0)
+    box = high - low + 1
+    mask = np.zeros(tuple(box), dtype=bool)
+    local = voxels - low
+    mask[tuple(local.T)] = True
+    anchors = []
+    for side in _SIDES:
+        axis, up = "ijk".index(side[1]), side[0] == "+"
+        face_area = float(np.prod(np.delete(spacing, axis)))
+        counts = np.count_nonzero(mask, axis=tuple(a for a in range(3) if a != axis)).astype(np.float64)
+        if up:
+            counts = counts[::-1]  # from the outermost slice inwards
+        at_border = (high[axis] == shape[axis] - 1) if up else (low[axis] == 0)
+        depth = max(1, int(round(CUT_DEPTH_M / spacing[axis])))
+        if at_border:
+            why = f"cut end at the image's border ({side})"
+        else:
+            further = depth + max(1, int(round(GROWTH_DEPTH_M / spacing[axis])))
+            if further >= len(counts) or counts[further] > MAX_GROWTH * counts[:depth].max():
+                continue  # a rounded end (or too thin to tell)
+            why = f"cut end where the labels stop ({side})"
+        slab = np.zeros_like(mask)
+        index = [slice(None)] * 3
+        index[axis] = slice(box[axis] - depth, None) if up else slice(0, depth)
+        slab[tuple(index)] = mask[tuple(index)]
+        pieces, count = ndimage.label(slab, structure=np.ones((3, 3, 3), dtype=bool))
+        if not count:
+            continue
+        # a piece's area: its voxels in the outermost slice it reaches on this side
+        outer = np.take(pieces, box[axis] - 1 if up else 0, axis=axis)
+        areas = np.bincount(outer.ravel(), minlength=count + 1)[1:] * face_area
+        of_voxel = pieces[tuple(local.T)]
+        for piece in np.flatnonzero(areas >= MIN_CUT_AREA_M2):
+            particles = np.unique(np.asarray(model.voxel_particle)[of_voxel == piece + 1]).astype(np.int32)
+            anchors.append(Anchor(particles, f"{why}, {areas[piece] * 1e6:.0f} mm²"))
+    return anchors
+
+
+def _open_base(model, voxels: np.ndarray) -> list[Anchor]:
+    spacing = np.asarray(model.spacing, dtype=np.float64)
+    points = np.asarray(model.origin, dtype=np.float64) + (voxels * spacing) @ np.asarray(model.direction).T
+    centre = points.mean(axis=0)
+    sample = points[:: max(1, len(points) // 200_000)] - centre
+    axis = np.linalg.svd(sample, full_matrices=False)[2][0]
+    t = (points - centre) @ axis
+    ends = [(_opening(points[t <= t.min() + OPENING_SLAB_M], axis), np.count_nonzero(t <= t.min() + BASE_SLAB_M)),
+            (_opening(points[t >= t.max() - OPENING_SLAB_M], axis), np.count_nonzero(t >= t.max() - BASE_SLAB_M))]
+    if ends[1] > ends[0]:  # the larger opening, then the more voxels
+        axis, t = -axis, -t
+    rest = (np.asarray(model.particles, dtype=np.float64) - centre) @ axis
+    particles = np.flatnonzero(rest <= t.min() + BASE_SLAB_M).astype(np.int32)
+    if not len(particles):
+        particles = np.array([int(np.argmin(rest))], dtype=np.int32)
+    return [Anchor(particles, f"open base: the {BASE_SLAB_M * 1e3:g} mm slab at the wide end of the long axis")]
+
+
+def _opening(points: np.ndarray, axis: np.ndarray, cell: float = 1e-3) -> float:
+    """Area [m²] of the hole a slab of ``points`` encloses, seen along ``axis``: a ventricle's
+    base is a ring around its opening, its apex a closed cap (no hole)."""
+    if not len(points):
+        return 0.0
+    u = np.cross(axis, [1.0, 0.0, 0.0] if abs(axis[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    cells = np.floor(np.stack([points @ u, points @ v], axis=1) / cell).astype(np.int64)
+    cells -= cells.min(axis=0) - 1
+    image = np.zeros(tuple(cells.max(axis=0) + 2), dtype=bool)
+    image[tuple(cells.T)] = True
+    image = ndimage.binary_closing(image, iterations=1)  # voxels sparser than the cells
+    return float(np.count_nonzero(ndimage.binary_fill_holes(image) & ~image)) * cell * cell
