@@ -16,7 +16,7 @@ from dual_model_builder.image import MAX_SIDE, Grid, check_same_grid, downsample
 from dual_model_builder.volume import load_volume
 from palpate import launch
 from touch_bridge.image_feed import ImageFeed
-from touch_bridge.server import TouchServer
+from touch_bridge.server import IMAGE_PART_BYTES, TouchServer
 
 
 def _npy(tmp_path, name: str, array: np.ndarray, spacing=(1.0, 1.0, 1.0)):
@@ -123,30 +123,37 @@ def test_the_bridge_feed_serves_a_matching_image_and_refuses_another(pat4, tmp_p
     assert broken.state.startswith("refused:") and "file not found" in errors[-1]
 
 
-def test_the_server_serves_the_image_bytes_even_to_a_slow_reader():
-    """A CT's copy is 15 MB: the response must reach a reader slower than the WebSocket close
-    timeout (websockets aborts a plain-HTTP connection that long after the response)."""
+def _slow_get(port: int, path: str, *, seconds: float) -> bytes:
+    """GET ``path`` reading 64 KiB every ``seconds`` (a page too busy to read); the raw response."""
     import socket as sockets
 
-    body = np.random.default_rng(2).integers(0, 256, 12_000_000, dtype=np.uint8).tobytes()
+    with sockets.create_connection(("127.0.0.1", port), timeout=30) as conn:
+        conn.setsockopt(sockets.SOL_SOCKET, sockets.SO_RCVBUF, 1 << 16)
+        conn.sendall(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode())
+        received = b""
+        while chunk := conn.recv(1 << 16):
+            received += chunk
+            __import__("time").sleep(seconds)
+    return received
+
+
+def test_the_server_serves_the_image_in_parts_even_to_a_slow_reader():
+    """A CT's copy is 15 MB: websockets answers plain HTTP inside its opening handshake, whose
+    5 s open_timeout cut off a body a loaded page read for longer; each 1 MiB part must reach a
+    reader that takes 1 s over it (and past the WebSocket close timeout, 0.3 s)."""
+    body = np.random.default_rng(2).integers(0, 256, 3 * IMAGE_PART_BYTES + 1000, dtype=np.uint8).tobytes()
     with TouchServer() as server:
         path = server.set_image(body, {"shape": [len(body), 1, 1]})
-        with sockets.create_connection(("127.0.0.1", server.port), timeout=30) as conn:
-            conn.sendall(f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n\r\n".encode())
-            received = b""
-            while len(received) < len(body) + 1000:
-                chunk = conn.recv(1 << 16)
-                if not chunk:
-                    break
-                received += chunk
-                if len(received) < 2_000_000:
-                    __import__("time").sleep(0.002)  # a slow start: the body takes > 1 s to read
-        head, _, got = received.partition(b"\r\n\r\n")
-        assert head.startswith(b"HTTP/1.1 200") and b"application/octet-stream" in head
+        got = b""
+        for part in range(4):
+            head, _, data = _slow_get(server.port, f"{path}/{part}", seconds=0.06).partition(b"\r\n\r\n")
+            assert head.startswith(b"HTTP/1.1 200") and b"application/octet-stream" in head
+            got += data
         assert got == body
-        with pytest.raises(urllib.error.HTTPError) as refused:
-            urllib.request.urlopen(f"http://127.0.0.1:{server.port}/image/99")
-        assert refused.value.code == 404
+        for missing in (f"{path}/4", f"{path}/-1", f"{path}/x", path, "/image/99/0"):
+            with pytest.raises(urllib.error.HTTPError) as refused:
+                urllib.request.urlopen(f"http://127.0.0.1:{server.port}{missing}")
+            assert refused.value.code == 404, missing
 
 
 def test_a_slow_client_gets_its_frames_between_its_poses():

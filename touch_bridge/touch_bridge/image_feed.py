@@ -6,7 +6,7 @@ builds from; the bridge reads the file itself, once, on a thread of its own, and
 against each model it receives (a model carries its label grid: ``shape``, ``spacing``,
 ``origin``, ``direction``).  No new topic: a 15 MB latched ROS message would cross DDS to every
 subscriber for one consumer, and the page fetches the copy over the bridge's page server anyway
-(``TouchServer.set_image``, ``/image/<n>``).
+(``TouchServer.set_image``, in parts at ``/image/<n>/<k>``).
 
 :class:`ImageFeed` never blocks the bridge: reading and shrinking the image (0.4 s for HVSMR
 pat4, ~1.5 s for a 512 x 512 x 239 CT) runs on its thread; the model's arrival only compares

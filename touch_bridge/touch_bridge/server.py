@@ -58,6 +58,19 @@ _IMPORTMAP = re.compile(r"<script type=\"importmap\">(.*?)</script>", re.S)
 _LOOPBACK_NAMES = ("localhost",)
 #: How long the image copy's HTTP response may take to reach the page (a tablet on Wi-Fi) [s].
 IMAGE_SEND_TIMEOUT_S = 120.0
+#: The image copy is served in parts of this size, ``/image/<n>/<part>``: websockets answers a
+#: plain-HTTP request inside its opening handshake, which ``open_timeout`` (5 s) bounds, so a
+#: body the reader takes longer over is cut off -- a loaded machine's page took a 12 MB CT in
+#: over 5 s and never got it.  1 MiB in 5 s asks for 0.2 MB/s.
+IMAGE_PART_BYTES = 1 << 20
+
+
+def _image_part(body: bytes, token: str) -> bytes | None:
+    """Part ``token`` (decimal digits) of the image copy, or None when there is no such part."""
+    if not (token.isascii() and token.isdigit() and len(token) <= 6):
+        return None
+    start = int(token) * IMAGE_PART_BYTES
+    return body[start:start + IMAGE_PART_BYTES] if start < len(body) else None
 
 
 def _is_loopback(host: str) -> bool:
@@ -284,7 +297,9 @@ class TouchServer:
 
     def set_image(self, body: bytes, meta: dict) -> str:
         """Serve an image volume over HTTP and tell every client (now and later) with an ``image``
-        text frame (``meta``, its ``url`` and ``bytes``); returns the path it is served at.
+        text frame (``meta``, its ``url``, ``bytes`` and ``part_bytes``); returns the path it is
+        served under: part ``k`` (bytes ``k * part_bytes`` on, :data:`IMAGE_PART_BYTES`) at
+        ``<path>/<k>``.
 
         Over HTTP, not the page's socket: the browser's network process takes the body in while
         the page draws, and the poses keep their own connection (sent on the socket, 15 MB of a
@@ -292,7 +307,7 @@ class TouchServer:
         self._image_serial += 1
         path = f"/image/{self._image_serial}"
         self._image = (path, bytes(body))
-        text = protocol.encode_text("image", url=path, bytes=len(body), **meta)
+        text = protocol.encode_text("image", **{**meta, "url": path, "bytes": len(body), "part_bytes": IMAGE_PART_BYTES})
         self._image_text = text
         self._call(self._fan_text, text)
         return path
@@ -489,8 +504,9 @@ class TouchServer:
             return self._refuse(403, "path traversal refused", websocket=False)
         entry = self._files.get(path)
         image = self._image
-        if entry is None and image is not None and path == image[0]:
-            entry = (image[1], "application/octet-stream")
+        if entry is None and image is not None and path.startswith(image[0] + "/"):
+            part = _image_part(image[1], path[len(image[0]) + 1:])
+            entry = None if part is None else (part, "application/octet-stream")
             # websockets aborts a plain-HTTP connection close_timeout after handing the response
             # over: a 15 MB body needs longer than the 0.3 s a WebSocket's close gets
             connection.close_timeout = IMAGE_SEND_TIMEOUT_S

@@ -51,7 +51,32 @@ export function imageProblem(message) {
       || !message.direction.every((row) => finiteArray(row, 3))) return 'bad direction';
   if (!(Number.isFinite(message.scale) && message.scale > 0 && Number.isFinite(message.offset))) return 'bad scale';
   if (message.bytes !== message.shape[0] * message.shape[1] * message.shape[2]) return 'size does not match the shape';
+  if (!Number.isInteger(message.part_bytes) || message.part_bytes <= 0) return 'bad part size';
   return null;
+}
+
+/** The image copy, fetched part by part (`<url>/<k>`, `part_bytes` each; server.py says why), each
+ * part tried up to three times; `progress(bytes)` after each. */
+async function fetchParts({ url, bytes, part_bytes: partBytes }, progress) {
+  const voxels = new Uint8Array(bytes);
+  for (let k = 0, start = 0; start < bytes; k++, start += partBytes) {
+    const expected = Math.min(partBytes, bytes - start);
+    for (let attempt = 1; ; attempt++) {
+      try {
+        const response = await fetch(`${url}/${k}`, { credentials: 'same-origin' });
+        if (!response.ok) throw new Error(`HTTP ${response.status}`);
+        const part = new Uint8Array(await response.arrayBuffer());
+        if (part.byteLength !== expected) throw new Error(`part ${k}: ${part.byteLength} of ${expected} bytes`);
+        voxels.set(part, start);
+        break;
+      } catch (error) {
+        if (attempt >= 3) throw error;
+        console.warn(`image: part ${k}, try ${attempt}: ${error.message}; again`);
+      }
+    }
+    progress(start + expected);
+  }
+  return voxels;
 }
 
 export class Slices {
@@ -75,7 +100,7 @@ export class Slices {
     this.window = null;         // {level, width} in image units
     this.loads = 0;
     this.problem = '';
-    this.incoming = null;       // the image being fetched: {url, bytes}
+    this.incoming = null;       // the image being fetched: {url, bytes, received}
     this._outlineAt = 0;
     this._outlineSerial = -1;
     this.insetCamera = new THREE.OrthographicCamera(-1, 1, 1, -1, -10, 10);
@@ -85,21 +110,19 @@ export class Slices {
   async onMessage(message) {
     const problem = imageProblem(message);
     if (problem) { this.problem = problem; console.warn(`image: ${problem}; not shown`); return; }
-    this.incoming = { url: message.url, bytes: message.bytes };
-    let buffer;
+    const incoming = { url: message.url, bytes: message.bytes, received: 0 };
+    this.incoming = incoming;
+    let voxels;
     try {
-      const response = await fetch(message.url, { credentials: 'same-origin' });
-      if (!response.ok) throw new Error(`HTTP ${response.status}`);
-      buffer = await response.arrayBuffer();
+      voxels = await fetchParts(message, (received) => { incoming.received = received; });
     } catch (error) {
       this.problem = `fetch failed: ${error.message}`;
       console.warn('image:', this.problem);
       return;
     } finally {
-      this.incoming = null;
+      if (this.incoming === incoming) this.incoming = null;
     }
-    if (buffer.byteLength !== message.bytes) { this.problem = 'truncated'; console.warn('image: truncated'); return; }
-    this.load(message, new Uint8Array(buffer));
+    this.load(message, voxels);
   }
 
   load(meta, voxels) {
