@@ -33,6 +33,8 @@ palpate_sim:
     solver.anchor: auto                      # auto = held by the vessels' cut ends, else the open base
                                              # (pins anchor0, ...); tether = every particle tied softly;
                                              # none = floats (the paper's model)
+    solver.pericardium_stiffness: 300000.0   # [Pa/m] anchor auto: the pericardium's springs along the
+                                             # surface normal (the heart slides along them); 0 = none
     solver.tether: false                     # tie every particle to its rest position
     solver.tether_compliance: 0.01           # [s^2] tether compliance, (0, 1e6]
     solver.gravity: [0.0, 0.0, 0.0]          # [m/s^2] in the model frame

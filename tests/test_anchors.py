@@ -96,10 +96,12 @@ def test_an_open_cup_is_held_by_its_open_base_not_its_apex():
 
 
 def _pull(sim, point, direction, distance=5 * MM, steps=90):
-    sim.touch_begin("finger", point)
+    """Pull the surface at ``point`` by ``distance`` along ``direction`` in 0.5 s, hold; the grabbed particles."""
+    grabbed = sim.touch_begin("finger", point).particles
     for n in range(1, steps + 1):
         sim.touch_move("finger", point + direction * distance * min(1.0, n / 30))
         sim.step()
+    return grabbed
 
 
 def _side_point(model):
@@ -120,23 +122,55 @@ def test_the_anchors_hold_their_particles_and_take_the_pull():
     moved = np.linalg.norm(held.positions[anchored] - model.particles[anchored], axis=1)
     assert moved.max() < 0.05 * MM  # held where they were
     forces = held.forces()
-    finger, anchor = forces["finger"], forces["anchor0"]
+    finger, anchor, pericardium = forces["finger"], forces["anchor0"], forces["pericardium"]
     assert finger @ direction > 0.01  # N: the finger pulls the tissue outwards
-    # settled: what the finger applies, the anchor takes back (its reaction, as a pin's)
-    assert np.linalg.norm(finger + anchor) < 0.05 * np.linalg.norm(finger)
+    # settled: what the finger applies, the anchor and the pericardium take back (reactions, as a pin's)
+    assert np.linalg.norm(finger + anchor + pericardium) < 0.05 * np.linalg.norm(finger)
+    assert anchor @ direction < 0 and pericardium @ direction < 0
     assert np.linalg.norm(floating.forces()["finger"]) < 0.2 * np.linalg.norm(finger)  # nothing to pull against
 
     def centroid(s):
         return float(np.linalg.norm(s.masses @ (s.positions - model.particles)) / s.masses.sum())
 
     pulled = {"held": centroid(held), "floating": centroid(floating)}
-    assert pulled["held"] < pulled["floating"]  # it swings on its vessel, the floating one is carried
+    # held in place (what moves is the pulled side of this small ball); the floating one is carried
+    assert pulled["held"] < 0.5 * pulled["floating"]
     for sim in (held, floating):  # let go: the held heart comes back, the floating one stays where it was left
         sim.touch_end("finger")
         for _ in range(240):
             sim.step()
-    assert centroid(held) < 0.6 * pulled["held"]  # on its way back (the vessel's bending brings it)
+    assert centroid(held) < 0.1 * pulled["held"]  # back where it was
     assert centroid(floating) > 0.8 * pulled["floating"]
+
+
+def test_the_pericardium_lets_the_surface_slide_and_holds_it_along_its_normal():
+    model = _model("ball")
+    centre = model.particles.mean(axis=0)
+    angle = 0.02  # rad about z through the ball's centre: the surface slides along itself
+    c, s = np.cos(angle), np.sin(angle)
+    rotation = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    turned = centre + (model.particles - centre) @ rotation.T
+    shift = np.array([0.0, 0.0, float(np.median(np.linalg.norm(turned - model.particles, axis=1)))])
+    force = {}
+    for name, positions in (("slid", turned), ("shifted", model.particles + shift)):
+        # a step of 1 µs: the springs' goals are set for the state given, which the step hardly moves
+        sim = Simulation(model, SolverParams(anchor="auto", time_step=1e-6))
+        sim.set_state(positions, np.tile([0.0, 0.0, 0.0, 1.0], (model.n_particles, 1)))
+        sim.step()
+        force[name] = np.linalg.norm(sim.forces()["pericardium"])
+        assert set(sim.pins) == set() and sim.pericardium is not None
+    assert force["slid"] < 0.1 * force["shifted"]
+    total_area = float(np.sum(_surface_area(model)))
+    # the springs along the normal: ∫ k (d·n) n dA over a sphere moved by d is k d A / 3
+    assert force["shifted"] == pytest.approx(SolverParams().pericardium_stiffness * shift[2] * total_area / 3,
+                                             rel=0.1)
+    sim = Simulation(model, SolverParams(anchor="auto", pericardium_stiffness=0.0))
+    assert sim.pericardium is None and "pericardium" not in sim.forces()
+
+
+def _surface_area(model):
+    v, f = model.vertices, model.faces
+    return 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
 
 
 def test_anchors_are_not_the_users_pins():
@@ -148,6 +182,7 @@ def test_anchors_are_not_the_users_pins():
     assert set(sim.pins) == {"p"} and set(sim.anchors) == {"anchor0"}
     assert sim.clear_pins() == 1 and set(sim.anchors) == {"anchor0"}
     for call in (lambda: sim.touch_begin("anchor0", model.vertices[0]), lambda: sim.pin("anchor0"),
+                 lambda: sim.touch_begin("pericardium", model.vertices[0]), lambda: sim.unpin("pericardium"),
                  lambda: sim.unpin("anchor0"), lambda: sim.touch_end("anchor0"),
                  lambda: sim.touch_move("anchor12", model.vertices[0])):
         with pytest.raises(ValueError, match="reserved for the anchors"):
@@ -274,3 +309,23 @@ def test_the_node_anchors_by_default_and_publishes_the_anchors_and_their_force(r
     node.set_parameters([Parameter("solver.anchor", value="none")])
     ros.spin_until(lambda: not anchors_from_msg(anchors.messages[-1])[1], what="no anchors")
     assert not node.set_parameters([Parameter("solver.anchor", value="glued")])[0].successful
+
+
+@pytest.mark.slow
+def test_a_10_mm_pull_on_the_lv_free_wall_moves_the_ct_heart_less_than_1_mm():
+    path = data_file(MMWHS)
+    model = build_dual_model(load_volume(path, labels=list(MMWHS_LABELS)), particles=2100, seed=0)
+    lv, rv = model.particle_label == 205, model.particle_label == 600
+    direction = model.particles[lv].mean(axis=0) - model.particles[rv].mean(axis=0)
+    direction /= np.linalg.norm(direction)  # from the RV to the LV: the LV's free wall faces along it
+    wall = np.flatnonzero(model.vertex_label == 205)
+    point = model.vertices[wall[np.argmax(model.vertices[wall] @ direction)]]
+    moved = {}
+    for mode in ("auto", "none"):
+        sim = Simulation(model, SolverParams(anchor=mode))
+        grabbed = _pull(sim, point, direction, distance=10 * MM, steps=150)
+        centroid = sim.masses @ (sim.positions - model.particles) / sim.masses.sum()
+        under = np.mean(sim.positions[grabbed] - model.particles[grabbed], axis=0)
+        moved[mode] = (float(np.linalg.norm(centroid)), float(under @ direction))
+    assert moved["auto"][0] < 1 * MM and moved["auto"][1] > 9 * MM  # the heart stays; the wall follows
+    assert moved["none"][0] > 8 * MM  # floating, the pull carries it

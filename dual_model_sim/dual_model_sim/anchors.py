@@ -29,8 +29,21 @@ The rule (``find_anchors``), on the model's own voxels (the grid the labels came
    positions lie in that slab are one anchor.
 
 An anchor holds each of its particles' centres at its rest position, as a pin does (the same
-links and stiffness); its reaction force is a pin's (``Simulation.forces``).  What it found on
-the project's volumes is in docs/simulation.md, "Anchors".
+links and stiffness); its reaction force is a pin's (``Simulation.forces``).
+
+3. **The pericardium** (``surface_support``).  Held by its vessels alone, a soft heart swings and
+   bends about them (a 10 mm pull on the LV free wall of MM-WHS 1002 carries its centroid 7 mm).
+   In the chest the pericardial sac and the organs around it keep the heart in place while it
+   slides inside them: cardiac models put that on the epicardium as springs along the surface
+   normal (Pfaller et al., "The importance of the pericardium for cardiac biomechanics",
+   Biomech Model Mechanobiol 18:503-529, 2019; Strocchi et al., J Biomech 101:109645, 2020).
+   So does this: every particle under the surface is pulled back along its rest normal ``n`` by
+   ``k A ((x - x̄) . n)`` (``k`` = ``SolverParams.pericardium_stiffness`` in Pa/m, ``A`` the
+   surface area its skinning weights give it), free along the surface (the step sets each
+   spring's goal to the particle's own tangential position at the step's start).
+
+What the rule found on the project's volumes, and what a pull does, is in docs/simulation.md,
+"Anchors".
 """
 
 from __future__ import annotations
@@ -38,13 +51,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
+from scipy import ndimage, sparse
 
-from msgs_py.values import ANCHOR_PREFIX, is_anchor_id  # noqa: F401 - the anchors' touch ids
+from msgs_py.values import ANCHOR_PREFIX, PERICARDIUM_ID, is_anchor_id  # noqa: F401 - the reserved touch ids
 
 from .params import CHOICES
 
-__all__ = ["ANCHOR_MODES", "ANCHOR_PREFIX", "is_anchor_id", "BASE_SLAB_M", "CUT_DEPTH_M", "GROWTH_DEPTH_M", "MAX_GROWTH", "MIN_CUT_AREA_M2",
+__all__ = ["ANCHOR_MODES", "ANCHOR_PREFIX", "PERICARDIUM_ID", "SurfaceSupport", "is_anchor_id", "surface_support", "BASE_SLAB_M", "CUT_DEPTH_M", "GROWTH_DEPTH_M", "MAX_GROWTH", "MIN_CUT_AREA_M2",
            "Anchor", "find_anchors"]
 
 #: ``SolverParams.anchor``: the rule above; every particle softly tied to its rest position
@@ -71,6 +84,32 @@ class Anchor:
 
     particles: np.ndarray  # (n,) int32, model order, ascending
     why: str               # what the rule found there, for people
+
+
+@dataclass(frozen=True)
+class SurfaceSupport:
+    """The particles under the surface, with their share of it (the pericardium's springs)."""
+
+    particles: np.ndarray  # (n,) int32, model order, ascending
+    normals: np.ndarray    # (n, 3) unit outward normals at rest
+    areas: np.ndarray      # (n,) m²
+
+
+def surface_support(model) -> SurfaceSupport:
+    """Each particle's share of the rest surface: the area vectors of the triangles (a third at
+    each corner) summed through the skinning weights; particles with none are left out."""
+    vertices = np.asarray(model.vertices, dtype=np.float64)
+    faces = np.asarray(model.faces, dtype=np.int64)
+    cross = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    at_vertex = np.zeros_like(vertices)
+    for corner in range(3):
+        np.add.at(at_vertex, faces[:, corner], cross / 6.0)  # half the cross product, a third per corner
+    weights = sparse.csr_matrix((model.weights_data, model.weights_indices, model.weights_indptr),
+                                shape=(len(vertices), len(model.particles)))
+    vectors = np.asarray(weights.T @ at_vertex)
+    areas = np.linalg.norm(vectors, axis=1)
+    particles = np.flatnonzero(areas > 0.0).astype(np.int32)
+    return SurfaceSupport(particles, vectors[particles] / areas[particles, None], areas[particles])
 
 
 def find_anchors(model) -> list[Anchor]:

@@ -39,6 +39,12 @@ MYOCARDIUM_YOUNGS_MODULUS = 18e3
 #: commonly modelled at 0.45–0.49, see docs/simulation.md, "Poisson's ratio").
 DEFAULT_POISSON_RATIO = 0.45
 
+#: Default stiffness of the pericardium's springs, Pa/m (0.3 kPa per mm the surface moves along its
+#: normal): with it a 10 mm pull on the left-ventricle free wall moves the heart's centroid less than
+#: 1 mm on MM-WHS 1002 (all labels and label 205), HVSMR pat0 and the phantom, where 1e5 Pa/m
+#: leaves 0.4-1.8 mm (docs/simulation.md, "Anchors").
+DEFAULT_PERICARDIUM_STIFFNESS = 3e5
+
 
 @dataclass(frozen=True)
 class ParameterSpec:
@@ -90,6 +96,9 @@ PARAMETER_SPECS: dict[str, ParameterSpec] = {
         "ends or else the open base (dual_model_sim.anchors; the anchors are pins 'anchor0', ...); "
         "'tether' = every particle softly tied to its rest position (as tether: true); 'none' = "
         "nothing (the paper's model floats)"),
+    "pericardium_stiffness": ParameterSpec(
+        "Pa/m", 0.0, 1e9, "anchor auto: the pericardium and the organs around the heart, as springs "
+        "along the surface normal per unit area (the heart slides along them); 0 = none"),
     "tether": ParameterSpec(
         "bool", None, None, "tie every particle to its rest position with a soft spring"),
     "tether_compliance": ParameterSpec(
@@ -142,6 +151,7 @@ class SolverParams:
     touch_particles: int = _spec_field("touch_particles", default=4)
     touch_radius: float = _spec_field("touch_radius", default=0.0)
     anchor: str = _spec_field("anchor", default="none")
+    pericardium_stiffness: float = _spec_field("pericardium_stiffness", default=DEFAULT_PERICARDIUM_STIFFNESS)
     tether: bool = _spec_field("tether", default=False)
     tether_compliance: float = _spec_field("tether_compliance", default=1e-2)
     gravity: tuple[float, float, float] = _spec_field("gravity", default=(0.0, 0.0, 0.0))

@@ -48,7 +48,7 @@ from scipy import sparse
 from msgs_py.model_file import DualModel
 
 from . import kernels, materials, threads as _threads
-from .anchors import Anchor, find_anchors, is_anchor_id
+from .anchors import PERICARDIUM_ID, Anchor, SurfaceSupport, find_anchors, is_anchor_id, surface_support
 from .contact import ProbeSet
 from .groups import (DENSITY_KG_M3, SHAPE_CALIBRATION, _voxel_offsets, build_groups, group_extents,  # noqa: F401
                      group_moduli, particle_mass_and_moments, particle_order, rigid_shape_error,
@@ -196,7 +196,9 @@ class Simulation:
         self._volume_shape: tuple[np.ndarray, np.ndarray] | None = None  # (u, base): volume_offsets
         self._apply_material(params)
         self._found_anchors: list[Anchor] | None = None  # find_anchors(model), once
-        self._install_anchors(params.anchor)
+        self._support: SurfaceSupport | None = None  # surface_support(model), once
+        self._support_links: tuple[slice, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._install_anchors(params)
         self.time_s = 0.0
         self.steps = 0
         self.diverged_steps = 0
@@ -265,7 +267,7 @@ class Simulation:
     def pins(self) -> dict[str, TouchState]:
         """Pins, id -> state (``anchor_rest`` and ``target`` re-create one on another model); the
         anchors are not among them (:attr:`anchors`)."""
-        return {key: t for key, t in self._touches.items() if t.pinned and not is_anchor_id(key)}
+        return {key: t for key, t in self._touches.items() if t.pinned and not _reserved(key)}
 
     @property
     def anchors(self) -> dict[str, TouchState]:
@@ -278,21 +280,43 @@ class Simulation:
         found = self._found_anchors or []
         return {f"anchor{n}": a.why for n, a in enumerate(found) if f"anchor{n}" in self._touches}
 
-    def _install_anchors(self, mode: str) -> None:
-        """Replace the anchors by those of ``mode`` (``"auto"``: the rule's; otherwise none)."""
-        for key in [k for k in self._touches if is_anchor_id(k)]:
+    @property
+    def pericardium(self) -> TouchState | None:
+        """The pericardium's springs (``anchor`` auto, ``pericardium_stiffness`` > 0), or None: a pin of
+        every particle under the surface, each link as stiff as ``pericardium_stiffness`` times its
+        share of the surface, its goal moved along the surface each step (``dual_model_sim.anchors``)."""
+        return self._touches.get(PERICARDIUM_ID)
+
+    def _install_anchors(self, params: SolverParams) -> None:
+        """Replace the anchors and the pericardium by those of ``params`` (``anchor`` ``"auto"``: the
+        rule's; otherwise none)."""
+        for key in [k for k in self._touches if _reserved(k)]:
             del self._touches[key]
-        if mode == "auto":
-            if self._found_anchors is None:
-                self._found_anchors = find_anchors(self.model)
-            for n, anchor in enumerate(self._found_anchors):
-                rest = self._rest_model[anchor.particles]
-                centre = rest.mean(axis=0)
-                self._touches[f"anchor{n}"] = TouchState(
-                    touch_id=f"anchor{n}", particles=anchor.particles.astype(np.int32),
-                    offsets=np.zeros((len(rest), 3)), anchor_rest=centre, target=centre.copy(),
-                    active=False, pinned=True, goals=rest - centre)
         self._links_dirty = True
+        if params.anchor != "auto":
+            return
+        if params.pericardium_stiffness > 0.0:
+            if self._support is None:
+                self._support = surface_support(self.model)
+            support = self._support
+            rest = self._rest_model[support.particles]
+            centre = rest.mean(axis=0)
+            spring = params.pericardium_stiffness * support.areas  # N/m
+            shares = spring / (self._mass_model[support.particles]
+                               * self._link_stiffness[self._rank[support.particles]])
+            self._touches[PERICARDIUM_ID] = TouchState(
+                touch_id=PERICARDIUM_ID, particles=support.particles, offsets=np.zeros((len(rest), 3)),
+                anchor_rest=centre, target=centre.copy(), active=False, pinned=True, goals=rest - centre,
+                shares=shares)
+        if self._found_anchors is None:
+            self._found_anchors = find_anchors(self.model)
+        for n, anchor in enumerate(self._found_anchors):
+            rest = self._rest_model[anchor.particles]
+            centre = rest.mean(axis=0)
+            self._touches[f"anchor{n}"] = TouchState(
+                touch_id=f"anchor{n}", particles=anchor.particles.astype(np.int32),
+                offsets=np.zeros((len(rest), 3)), anchor_rest=centre, target=centre.copy(),
+                active=False, pinned=True, goals=rest - centre)
 
     def set_state(self, positions: np.ndarray, orientations: np.ndarray, *,
                   velocities: np.ndarray | None = None,
@@ -381,7 +405,7 @@ class Simulation:
         self._strain[:] = 0.0
         self._touches.clear()
         self._probe_set.clear()
-        self._install_anchors(self._params.anchor)
+        self._install_anchors(self._params)
 
     def set_params(self, params: SolverParams) -> None:
         """Use ``params`` from the next step (``ValueError`` if invalid, or if its material
@@ -389,9 +413,8 @@ class Simulation:
         Touches keep the particles they grabbed."""
         _check_params(params)
         self._apply_material(params)
-        previous, self._params = self._params, params
-        if params.anchor != previous.anchor:
-            self._install_anchors(params.anchor)
+        self._params = params
+        self._install_anchors(params)  # the material sets the pericardium's shares
 
     @property
     def group_stiffness(self) -> np.ndarray:
@@ -602,7 +625,7 @@ class Simulation:
         count = 0
         for key in list(self._touches):
             state = self._touches[key]
-            if state.pinned and not is_anchor_id(key):
+            if state.pinned and not _reserved(key):
                 count += 1
                 state.pinned = False
                 if not state.active:
@@ -685,6 +708,12 @@ class Simulation:
         self._link_rank = ranks
         self._link_ids = [s.touch_id for s in states]
         self._link_start = np.cumsum([0] + [len(s.particles) for s in states[:-1]], dtype=np.int64)
+        self._support_links = None
+        if PERICARDIUM_ID in self._touches and self._support is not None:
+            first = int(self._link_start[self._link_ids.index(PERICARDIUM_ID)])
+            support = self._support
+            self._support_links = (slice(first, first + len(support.particles)), self._rank[support.particles],
+                                   self._rest_model[support.particles], support.normals)
         self._work.touch_weight[:] = 0.0
         self._work.touch_target[:] = 0.0
         self._links_dirty = False
@@ -733,6 +762,10 @@ class Simulation:
         prm = self._params
         if self._links_dirty:
             self._rebuild_links()
+        if self._support_links is not None:  # the pericardium's goals slide to where the surface is
+            rows, ranks, rest, normals = self._support_links
+            x = self._x[ranks]
+            self._links.target[rows] = x - np.einsum("ij,ij->i", x - rest, normals)[:, None] * normals
         work = self._work
         # one sub-step: the kernel's own x_start/q_start hold the state before the step
         saved = (work.x_start, work.q_start) if prm.substeps == 1 else (self._x.copy(), self._q.copy())
@@ -825,11 +858,15 @@ def _check_params(params: SolverParams) -> None:
         raise ValueError("invalid solver parameters: " + "; ".join(problems))
 
 
+def _reserved(touch_id: str) -> bool:
+    return touch_id == PERICARDIUM_ID or is_anchor_id(touch_id)
+
+
 def _check_user_id(touch_id: str) -> str:
-    """``_check_id``, and not an anchor's id (anchors are the rule's, not a touch's)."""
+    """``_check_id``, and not an anchor's or the pericardium's id (those are the rule's)."""
     touch_id = _check_id(touch_id)
-    if is_anchor_id(touch_id):
-        raise ValueError(f"touch id {touch_id!r} is reserved for the anchors (anchor + digits)")
+    if _reserved(touch_id):
+        raise ValueError(f"touch id {touch_id!r} is reserved for the anchors (anchor + digits, pericardium)")
     return touch_id
 
 

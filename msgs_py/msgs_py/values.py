@@ -224,6 +224,8 @@ def load_stroke(path: str | Path) -> Stroke:
 
 #: Touch ids of the sim's anchors: ``anchor0``, ``anchor1``, ... (reserved: no user touch takes one).
 ANCHOR_PREFIX = "anchor"
+#: Touch id of the sim's pericardium (the surface's springs of ``anchor: auto``), reserved too.
+PERICARDIUM_ID = "pericardium"
 
 
 def is_anchor_id(touch_id: str) -> bool:
