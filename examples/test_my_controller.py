@@ -73,16 +73,17 @@ def _press(heart) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return moved, base, at_apex
 
 
-@pytest.mark.palpate(sim={"solver.tether": True, "solver.tether_compliance": 1e-4})
 def test_a_held_heart_pressed_5_mm_at_the_apex_keeps_its_base_within_1_mm(palpate_node_set):
-    # The tether ties every particle to its rest place with a stiff spring: the heart held in the chest.
+    # The sim holds the heart as the body does (solver.anchor auto, its default): by its vessels'
+    # ends (the phantom's base) and the pericardium, which lets the surface slide.
     moved, base, at_apex = _press(palpate_node_set)
     assert moved[at_apex].mean() > 0.6 * PRESS_M  # the press reached the wall...
     assert moved[base].max() < 1e-3               # ...and the base stays put
 
 
+@pytest.mark.palpate(sim={"solver.anchor": "none"})
 def test_a_free_heart_pressed_at_the_apex_moves_as_a_whole(palpate_node_set):
-    # Without a tether nothing holds the heart: the press pushes all of it, base included.
+    # With anchor none nothing holds the heart (the paper's model): the press pushes all of it, base included.
     moved, base, at_apex = _press(palpate_node_set)
     assert moved[at_apex].mean() > 0.6 * PRESS_M
     assert moved[base].mean() > 0.5 * PRESS_M

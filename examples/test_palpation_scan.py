@@ -36,8 +36,9 @@ DEPTH_M = 2e-3
 #: A 3 x 3 raster, 5 mm apart, centred on the free wall at the left ventricle's height.
 PITCH_M, HALF_WIDTH_M = 5e-3, 5e-3
 LV_LABEL = 1
-#: The sim's parameters for the scan (the tether holds the heart; damping settles a press in ~1 s).
-SIM = {"solver.tether": True, "solver.tether_compliance": 1e-4, "solver.damping": 30.0}
+#: The sim's parameters for the scan (the tether holds the heart, in place of the node's default anchors
+#: and pericardium, as the library's map below; damping settles a press in ~1 s).
+SIM = {"solver.anchor": "none", "solver.tether": True, "solver.tether_compliance": 1e-4, "solver.damping": 30.0}
 
 
 class RasterPalpator(Node):

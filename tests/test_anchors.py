@@ -282,12 +282,15 @@ def test_the_node_anchors_by_default_and_publishes_the_anchors_and_their_force(r
     from rclpy.parameter import Parameter
     from visualization_msgs.msg import MarkerArray
 
+    from dual_model_sim.sim_node import SimNode
     from msgs_py import codecs, names, qos
     from msgs_py.anchors import anchors_from_msg
-    from test_sim_node import Wire, make_sim
+    from test_sim_node import Wire
 
     model = _model("vessel to the border")
-    node = make_sim(ros)
+    node = ros.add(SimNode(context=ros.context, parameter_overrides=[  # the node's defaults, but no pins file
+        Parameter("rate_hz", value=30.0), Parameter("state_dir", value="")]))
+    assert node.get_parameter("solver.anchor").value == "auto"
     anchors = subscribe(ros, MarkerArray, names.anchors_topic(), qos.ANCHORS)
     force = subscribe(ros, WrenchStamped, names.touch_force_topic("anchor0"), qos.FORCE)
     wire = Wire(ros)

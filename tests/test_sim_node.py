@@ -33,6 +33,9 @@ def make_sim(ros, *, rate_hz: float = 30.0, factory=None, **overrides):
     # No pins file unless a test asks for one: another test's sim on the same model
     # version must not pick it up.
     overrides.setdefault("state_dir", "")
+    # These tests drive the node's mechanics on a 14 mm blob; where the node anchors a heart by
+    # default (solver.anchor auto) is tests/test_anchors.py's: here it floats unless a test says.
+    overrides.setdefault("solver.anchor", "none")
     params = [Parameter("rate_hz", value=float(rate_hz))]
     params += [Parameter(k, value=v) for k, v in overrides.items()]
     node = SimNode(context=ros.context, parameter_overrides=params,

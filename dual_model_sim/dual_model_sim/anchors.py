@@ -25,8 +25,10 @@ The rule (``find_anchors``), on the model's own voxels (the grid the labels came
 2. **The open base**, where no cut end is found: along the voxels' first principal axis (the
    long axis), the end whose :data:`OPENING_SLAB_M` slab, seen along the axis, encloses the larger
    hole (a ventricle's base is a ring around its opening, its apex a closed cap); where neither
-   end is open (a closed shape), the end whose slab holds more voxels.  The particles whose rest
-   positions lie in that slab are one anchor.
+   end is open (a closed whole heart whose vessels end inside the image, as the phantom's), the
+   narrower end, whose :data:`BASE_SLAB_M` slab holds fewer voxels: where the vessels leave (the
+   ventricles' dome is the broad end).  The particles whose rest positions lie in that slab
+   (:data:`BASE_SLAB_M`, at most :data:`BASE_FRACTION` of the long axis) are one anchor.
 
 An anchor holds each of its particles' centres at its rest position, as a pin does (the same
 links and stiffness); its reaction force is a pin's (``Simulation.forces``).
@@ -73,8 +75,12 @@ MAX_GROWTH = 1.3
 MIN_CUT_AREA_M2 = 20e-6
 #: The open base: the slab this thick at the wide end of the long axis [m].
 BASE_SLAB_M = 8e-3
+#: ... and at most this fraction of the long axis (a model a few centimetres long).
+BASE_FRACTION = 0.15
 #: An end's opening is looked for in a slab this thick (a base's rim is oblique to the long axis).
-OPENING_SLAB_M = 16e-3
+OPENING_SLAB_M = 24e-3
+#: A voxel lies in its particle's cluster: within this many cluster sizes of it (median).
+MAX_VOXEL_DISTANCE = 2.0
 _SIDES = ("-i", "+i", "-j", "+j", "-k", "+k")
 
 
@@ -113,12 +119,25 @@ def surface_support(model) -> SurfaceSupport:
 
 
 def find_anchors(model) -> list[Anchor]:
-    """The anchors of ``model`` by the module's rule (cut ends, else the open base)."""
+    """The anchors of ``model`` by the module's rule (cut ends, else the open base); none for a
+    model whose voxels do not lie in their particles (a synthetic one made without a volume)."""
     voxels = np.asarray(model.voxels, dtype=np.int64)
-    if not len(voxels):
+    if not len(voxels) or not _voxels_describe_particles(model, voxels):
         return []
     anchors = _cut_ends(model, voxels)
     return anchors if anchors else _open_base(model, voxels)
+
+
+def _voxels_describe_particles(model, voxels: np.ndarray) -> bool:
+    """Whether the voxels lie in their particles' clusters (map f): the median distance from a
+    voxel's centre to its particle at most :data:`MAX_VOXEL_DISTANCE` particle spacings."""
+    spacing = np.asarray(model.spacing, dtype=np.float64)
+    sample = slice(None, None, max(1, len(voxels) // 50_000))
+    centres = np.asarray(model.origin) + (voxels[sample] * spacing) @ np.asarray(model.direction).T
+    particles = np.asarray(model.particles, dtype=np.float64)
+    gap = np.linalg.norm(centres - particles[np.asarray(model.voxel_particle)[sample]], axis=1)
+    scale = (float(np.prod(spacing)) * len(voxels) / len(particles)) ** (1.0 / 3.0)  # a cluster's size
+    return float(np.median(gap)) <= MAX_VOXEL_DISTANCE * max(scale, float(spacing.max()))
 
 
 def _cut_ends(model, voxels: np.ndarray) -> list[Anchor]:
@@ -169,15 +188,21 @@ def _open_base(model, voxels: np.ndarray) -> list[Anchor]:
     sample = points[:: max(1, len(points) // 200_000)] - centre
     axis = np.linalg.svd(sample, full_matrices=False)[2][0]
     t = (points - centre) @ axis
-    ends = [(_opening(points[t <= t.min() + OPENING_SLAB_M], axis), np.count_nonzero(t <= t.min() + BASE_SLAB_M)),
-            (_opening(points[t >= t.max() - OPENING_SLAB_M], axis), np.count_nonzero(t >= t.max() - BASE_SLAB_M))]
-    if ends[1] > ends[0]:  # the larger opening, then the more voxels
+    openings = [_opening(points[t <= t.min() + OPENING_SLAB_M], axis),
+                _opening(points[t >= t.max() - OPENING_SLAB_M], axis)]
+    if max(openings) >= MIN_CUT_AREA_M2:
+        flip = openings[1] > openings[0]  # the open end
+    else:  # closed: the narrower end, where a whole heart's vessels leave (its ventricles' dome is broad)
+        flip = np.count_nonzero(t >= t.max() - BASE_SLAB_M) < np.count_nonzero(t <= t.min() + BASE_SLAB_M)
+    where = "open end" if max(openings) >= MIN_CUT_AREA_M2 else "narrow end (closed)"
+    if flip:
         axis, t = -axis, -t
     rest = (np.asarray(model.particles, dtype=np.float64) - centre) @ axis
-    particles = np.flatnonzero(rest <= t.min() + BASE_SLAB_M).astype(np.int32)
+    slab = min(BASE_SLAB_M, BASE_FRACTION * float(t.max() - t.min()))  # a small model: its end, not half of it
+    particles = np.flatnonzero(rest <= t.min() + slab).astype(np.int32)
     if not len(particles):
         particles = np.array([int(np.argmin(rest))], dtype=np.int32)
-    return [Anchor(particles, f"open base: the {BASE_SLAB_M * 1e3:g} mm slab at the wide end of the long axis")]
+    return [Anchor(particles, f"open base: the {slab * 1e3:.3g} mm slab at the long axis's {where}")]
 
 
 def _opening(points: np.ndarray, axis: np.ndarray, cell: float = 1e-3) -> float:

@@ -48,6 +48,8 @@ from scipy import sparse
 from msgs_py.model_file import DualModel
 
 from . import kernels, materials, threads as _threads
+from msgs_py.values import is_reserved_id as _reserved
+
 from .anchors import PERICARDIUM_ID, Anchor, SurfaceSupport, find_anchors, is_anchor_id, surface_support
 from .contact import ProbeSet
 from .groups import (DENSITY_KG_M3, SHAPE_CALIBRATION, _voxel_offsets, build_groups, group_extents,  # noqa: F401
@@ -856,10 +858,6 @@ def _check_params(params: SolverParams) -> None:
     problems = validate(params)
     if problems:
         raise ValueError("invalid solver parameters: " + "; ".join(problems))
-
-
-def _reserved(touch_id: str) -> bool:
-    return touch_id == PERICARDIUM_ID or is_anchor_id(touch_id)
 
 
 def _check_user_id(touch_id: str) -> str:

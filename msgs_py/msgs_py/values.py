@@ -232,3 +232,8 @@ def is_anchor_id(touch_id: str) -> bool:
     """Whether ``touch_id`` is an anchor's (``anchor`` + digits)."""
     rest = touch_id[len(ANCHOR_PREFIX):] if touch_id.startswith(ANCHOR_PREFIX) else ""
     return rest.isascii() and rest.isdigit()
+
+
+def is_reserved_id(touch_id: str) -> bool:
+    """Whether ``touch_id`` is the sim's own (an anchor's or the pericardium's), not a user's."""
+    return touch_id == PERICARDIUM_ID or is_anchor_id(touch_id)

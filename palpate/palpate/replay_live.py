@@ -25,7 +25,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from msgs_py import codecs, names, probes, qos
-from msgs_py.values import PROBE_ADD, ProbeCommand
+from msgs_py.values import PROBE_ADD, ProbeCommand, is_reserved_id
 
 from .record import CONTRACT_TOPICS, message_type
 from .recording import read_messages
@@ -106,6 +106,8 @@ def _keyframe_inputs(plan: ReplayPlan) -> list[tuple[str, object]]:
     version = plan.keyframe.model_version
     out: list[tuple[str, object]] = []
     for touch in plan.keyframe.snapshot.touches:
+        if is_reserved_id(touch.touch_id):  # the anchors and the pericardium: the sim's own, from its model
+            continue
         kinds = [("begin", touch.anchor_rest), ("move", touch.target)]
         kinds += [("pin", None)] * touch.pinned + [("end", None)] * (not touch.active)
         out += [(names.TOUCH, codecs.touch_to_msg(kind, touch.touch_id, point, model_version=version))
