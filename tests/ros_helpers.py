@@ -89,6 +89,41 @@ def logged(node: Node) -> list[str]:
     return lines
 
 
+# --------------------------------------------------------------------------- the bridge node
+
+
+def publish_model_and_poses(ros: Ros, model) -> None:
+    """Publish ``model`` on ``/dual_model`` (latched) and its rest poses at 30 Hz from the
+    test's node, as the builder and the sim would."""
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import UInt8MultiArray
+
+    from msgs_py import codecs, names, qos
+
+    model_pub = ros.node.create_publisher(UInt8MultiArray, names.DUAL_MODEL, qos.MODEL)
+    model_pub.publish(codecs.model_to_msg(model))
+    poses_pub = ros.node.create_publisher(PointCloud2, names.PARTICLE_POSES, qos.POSES)
+    identity = np.tile([0.0, 0.0, 0.0, 1.0], (model.n_particles, 1))
+
+    def publish():
+        poses_pub.publish(codecs.poses_to_msg(model.particles, identity, model_version=model.version))
+
+    ros.node.create_timer(1 / 30, publish)
+
+
+def start_bridge(ros: Ros, **overrides: Any):
+    """A bridge node in the test's context (page on a free port, numba ray casts), spun by its executor."""
+    from rclpy.parameter import Parameter
+
+    from touch_bridge.bridge_node import BridgeNode
+
+    # keep_alive_s 0: the tests that compare /touch sequences see no keep-alives in between
+    params = {"port": 0, "rviz_feedback_topic": "/palpate_test/feedback", "raycast_backend": "numba",
+              "keep_alive_s": 0.0, **overrides}
+    node = BridgeNode(context=ros.context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    return ros.add(node)
+
+
 # --------------------------------------------------------------------------- a stand-in solver
 
 

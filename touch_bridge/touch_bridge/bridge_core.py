@@ -12,7 +12,10 @@ current model and the latest particle poses, and
   through the same mapper;
 - on every pose frame skins the surface once (vertices + normals, shared with
   ray casting for the next touch), logs the frame to Rerun and sends the poses
-  and the touch markers to the page, timing each part (:class:`FrameCost`).
+  and the touch markers to the page, timing each part (:class:`FrameCost`);
+- keeps the sim's anchors (:class:`~touch_bridge.anchors.AnchorBook`) and shows
+  the current model's on the page and in Rerun, their total reaction force
+  beside the touches' forces.
 
 The bridge node wires ``emit_touch`` / ``emit_cut`` to the ``/touch`` and
 ``/cut`` publishers; tests and benchmarks wire them to lists.  Every method is
@@ -34,6 +37,7 @@ from .camera import Camera
 from msgs_py.values import BEGIN, END, MOVE, Stroke, TouchEvent
 
 from . import protocol
+from .anchors import Anchor, AnchorBook
 from .mapping import TouchMapper
 from .page_views import PageViews
 from .script import Script, ScriptPlayer
@@ -48,6 +52,7 @@ class PageSink(Protocol):
     def send_to(self, client_id: str, frame: bytes) -> None: ...
     def send_poses(self, version: int, positions: np.ndarray, orientations: np.ndarray) -> None: ...
     def send_status(self, status: dict) -> None: ...
+    def send_anchors(self, version: int, anchors: tuple[Anchor, ...]) -> None: ...
 
 
 def page_prefix(client_id: str) -> str:
@@ -155,7 +160,9 @@ class BridgeCore:
         self._emit_cut = emit_cut
         self._lock = threading.RLock()
         self._players: list[tuple[ScriptPlayer, float]] = []
-        self._touch_markers_sent = False
+        self._status_sent = False  # a status with touches or anchor forces went out: the next clears it
+        self.anchors = AnchorBook()
+        self._anchors_shown: tuple[Anchor, ...] = ()
         self._rate_times: deque[float] = deque(maxlen=120)
         self._forces: dict[str, tuple[np.ndarray, float]] = {}  # id -> (N, arrival time)
 
@@ -181,6 +188,7 @@ class BridgeCore:
             self.views.set_model(model)
             if self.view is not None:
                 self.view.set_model(model)
+            self._show_anchors()
 
     def on_poses(self, version: int, positions: np.ndarray, orientations: np.ndarray, *,
                  step_ms: float | None = None) -> FrameCost | None:
@@ -209,10 +217,11 @@ class BridgeCore:
             cost.rerun = t_rerun - t_skin
             if self.page is not None:
                 self.page.send_poses(version, positions, orientations)
-                markers = self.touch_markers()
-                if markers or self._touch_markers_sent:
-                    self.page.send_status({"touches": markers})
-                    self._touch_markers_sent = bool(markers)
+                markers, anchors_mN = self.touch_markers(), self.anchor_force_mN()
+                if markers or anchors_mN is not None or self._status_sent:
+                    extra = {} if anchors_mN is None else {"anchors_mN": anchors_mN}
+                    self.page.send_status({"touches": markers, **extra})
+                    self._status_sent = bool(markers) or anchors_mN is not None
             end = time.perf_counter()
             cost.page = end - t_rerun
             cost.total = end - start
@@ -248,12 +257,56 @@ class BridgeCore:
 
     def forces(self, now: float | None = None) -> dict[str, tuple[np.ndarray | None, np.ndarray]]:
         """``{id: (point or None, force N)}`` of the recent forces; the point is the touch's
-        target where this bridge drives the touch."""
+        target where this bridge drives the touch, an anchor's centre for a shown anchor."""
         now = time.monotonic() if now is None else now
         with self._lock:
             states = self.mapper.touch_states()
+            anchors = {anchor.anchor_id: anchor for anchor in self._anchors_shown}
             recent = {tid: force for tid, (force, at) in self._forces.items() if now - at <= self.FORCE_MAX_AGE_S}
-        return {tid: (states[tid].target if tid in states else None, force) for tid, force in recent.items()}
+        return {tid: (states[tid].target if tid in states else anchors[tid].centre if tid in anchors else None, force)
+                for tid, force in recent.items()}
+
+    # -- anchors -------------------------------------------------------------------------------
+    def on_anchors(self, version: int, anchors) -> bool:
+        """The sim's anchors (``msgs_py.anchors.anchors_from_msg``: model version, anchors).
+
+        Returns True when they are the current model's (shown now), False when they wait for
+        their model (:class:`~touch_bridge.anchors.AnchorBook`).
+
+        Raises
+        ------
+        ValueError
+            Naming what is wrong with them; what is shown stays.
+        """
+        with self._lock:
+            self.anchors.receive(version, anchors)
+            self._show_anchors()
+            model = self.mapper.model
+            return model is not None and model.version == self.anchors.version
+
+    def anchors_shown(self) -> tuple[Anchor, ...]:
+        """The anchors shown with the current model."""
+        with self._lock:
+            return self._anchors_shown
+
+    def anchor_force_mN(self) -> float | None:
+        """The magnitude of the sum of the shown anchors' recent reaction forces [mN], or None
+        when the sim reports none."""
+        forces = {tid: force for tid, (_, force) in self.forces().items()}
+        total = AnchorBook.total_force(self.anchors_shown(), forces)
+        return None if total is None else round(float(np.linalg.norm(total)) * 1e3, 2)
+
+    def _show_anchors(self) -> None:
+        """Send what the book says to show with the current model, where it changed (under the lock)."""
+        model = self.mapper.model
+        shown = self.anchors.shown(model.version if model is not None else None)
+        if shown is self._anchors_shown:  # the book hands out one tuple per message
+            return
+        self._anchors_shown = shown
+        if self.page is not None and model is not None:
+            self.page.send_anchors(model.version, shown)
+        if self.view is not None:
+            self.view.set_anchors(shown)
 
     # -- touch page ----------------------------------------------------------------------------
     def on_page_message(self, client_id: str, message: dict) -> None:

@@ -3,8 +3,10 @@
 Topics (names in ``msgs_py.names``):
 
 - subscribes ``/dual_model`` (latched), ``/particle_poses``, ``/diagnostics``
-  (the sim's step time, for the Rerun time series) and the RViz interactive
-  marker feedback topic (parameter ``rviz_feedback_topic``);
+  (the sim's step time, for the Rerun time series), the sim's anchors
+  (``/palpate_sim/anchors``, latched), every touch's, pin's and anchor's force
+  (``/palpate_sim/touch_force/<id>``) and the RViz interactive marker feedback
+  topic (parameter ``rviz_feedback_topic``);
 - publishes ``/touch`` (``InteractiveMarkerFeedback``), ``/cut``
   (``nav_msgs/Path``) and its own status on ``/diagnostics``.
 
@@ -38,9 +40,10 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import UInt8MultiArray
-from visualization_msgs.msg import InteractiveMarkerFeedback
+from visualization_msgs.msg import InteractiveMarkerFeedback, MarkerArray
 
 from msgs_py import codecs, diagnostics, names, qos
+from msgs_py.anchors import anchors_from_msg
 from msgs_py.diagnostics import BadInputLog, Level
 from msgs_py.node_params import parameter_descriptor
 from msgs_py.process import spin_node
@@ -260,6 +263,7 @@ class BridgeNode(Node):
         self.create_subscription(UInt8MultiArray, names.DUAL_MODEL, self._on_dual_model, qos.MODEL)
         self.create_subscription(PointCloud2, names.PARTICLE_POSES, self._on_particle_poses, qos.POSES_SUBSCRIBER)
         self.create_subscription(DiagnosticArray, names.DIAGNOSTICS, self._on_diagnostics, qos.DIAGNOSTICS)
+        self.create_subscription(MarkerArray, names.anchors_topic(), self._on_anchors, qos.ANCHORS)
         if values["rviz_feedback_topic"]:
             self.create_subscription(InteractiveMarkerFeedback, values["rviz_feedback_topic"],
                                      self._on_rviz_feedback, qos.TOUCH)
@@ -331,6 +335,19 @@ class BridgeNode(Node):
                 except ValueError:
                     pass
 
+    def _on_anchors(self, msg: MarkerArray) -> None:
+        try:
+            version, anchors = anchors_from_msg(msg)
+            current = self.core.on_anchors(version, anchors)
+        except ValueError as error:
+            self._bad.report("anchors", str(error))
+            return
+        for anchor in anchors:  # at once: the topic discovery would find them a period later
+            self._follow_force(names.touch_force_topic(anchor.anchor_id), anchor.anchor_id)
+        ids = ", ".join(f"{anchor.anchor_id} ({anchor.why})" for anchor in anchors) or "none"
+        self.get_logger().info(f"anchors of model version {version}: {ids}"
+                               + ("" if current else "; shown once that model is in"))
+
     def _discover_forces(self) -> None:
         """Follow every touch's force topic the sim has (its own touches and others')."""
         for topic, types in self.get_topic_names_and_types():
@@ -340,8 +357,12 @@ class BridgeNode(Node):
                 except ValueError as error:
                     self._bad.report("force_topic", str(error))
                     continue
-                self._force_subs[topic] = self.create_subscription(
-                    WrenchStamped, topic, lambda msg, touch_id=touch_id: self._on_force(touch_id, msg), qos.FORCE)
+                self._follow_force(topic, touch_id)
+
+    def _follow_force(self, topic: str, touch_id: str) -> None:
+        if topic not in self._force_subs:
+            self._force_subs[topic] = self.create_subscription(
+                WrenchStamped, topic, lambda msg, touch_id=touch_id: self._on_force(touch_id, msg), qos.FORCE)
 
     def _on_force(self, touch_id: str, msg: WrenchStamped) -> None:
         try:
@@ -421,6 +442,7 @@ class BridgeNode(Node):
             "touches_sent": self.touches_sent,
             "cuts_sent": self.cuts_sent,
             "stale_poses": self.core.stats.stale_poses,
+            "anchors": len(self.core.anchors_shown()),
             "bad_input_total": self._bad.total,
             # what the page server refused or dropped before a message reached the bridge
             **({f"server_{key}": value for key, value in dict(self.server.stats).items()}

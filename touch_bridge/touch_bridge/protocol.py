@@ -20,8 +20,24 @@ for ``up`` and ``cancel``.  :func:`parse_client_message` checks all of it and
 returns a normalised copy (floats, known keys only) or raises ``ValueError``
 naming the problem.
 
-Bridge -> page: text frames ``{"type": "welcome" | "status" | "error", ...}``
-and two binary frames, both little-endian, every section 4-byte aligned.
+Bridge -> page: text frames ``{"type": "welcome" | "status" | "error" | "image" | "anchors", ...}``
+and binary frames, little-endian, every section 4-byte aligned.
+
+``status`` carries ``text``, ``touches`` (``[{"id", "target": [3], "pinned", "force_mN"?}]``)
+and, while the sim reports anchor forces, ``anchors_mN``: the magnitude of the sum of the
+shown anchors' reaction forces, in mN.
+
+Anchors frame (text, after each change of the anchors the page should show, kept for pages
+that join later; :func:`encode_anchors_text`)::
+
+    {"type": "anchors", "version": <model version>, "colour": [r, g, b],
+     "anchors": [{"id": "anchor0", "why": "cut end, image border +z",
+                  "points": [[x, y, z], ...]}, ...]}
+
+``points`` are the held points (the anchored particles' rest positions, metres, model frame,
+rounded to 1 µm; they do not move), ``colour`` 0-255.  An empty ``anchors`` list: none to show.
+The page draws them for the model of that version only (the frame may come before its model
+frame), and they take no touches.
 
 Model frame (once per model version; the page builds a ``SkinnedMesh`` with one
 bone per particle, bones siblings)::
@@ -91,6 +107,8 @@ import time
 from typing import Any
 
 import numpy as np
+
+from msgs_py.anchors import ANCHOR_COLOUR
 
 from .skin import top_k_weights
 from .structures import face_structures, structure_colours, structure_table
@@ -484,6 +502,13 @@ def decode_pose_frame(frame: bytes) -> tuple[int, int, float, np.ndarray, np.nda
     orientations = np.frombuffer(frame, dtype="<f4", count=n_p * 4,
                                  offset=_POSE_HEADER.size + n_p * 12).reshape(n_p, 4)
     return version, serial, stamp, positions, orientations
+
+
+def encode_anchors_text(version: int, anchors) -> str:
+    """The ``anchors`` text frame of model ``version``'s anchors (``anchors.Anchor``)."""
+    return encode_text("anchors", version=int(version), colour=[round(255 * c) for c in ANCHOR_COLOUR[:3]],
+                       anchors=[{"id": anchor.anchor_id, "why": anchor.why, "points": np.round(anchor.points, 6)}
+                                for anchor in anchors])
 
 
 def encode_text(kind: str, **fields: Any) -> str:

@@ -11,6 +11,11 @@ entity                    archetype           when
 ``heart/particles``       ``Points3D``        per frame: particle positions
 ``heart/touches``         ``Points3D``        per frame: virtual particles (held touches)
 ``heart/pins``            ``Points3D``        per frame: pinned virtual particles
+``heart/anchors``         ``Points3D``        with the first frame after the sim's anchors
+                                              change: their held points (they stay put)
+``heart/forces``          ``Arrows3D``        per frame: each touch's, pin's and anchor's
+                                              reaction force at its point (an anchor's
+                                              centre); ``forces/<id>`` plots it in mN
 ``heart/cuts``            ``LineStrips3D``    each cut stroke, when it is sent
 ``stats/step_ms`` …       ``Scalars``         per frame: sim step time, pose rate, bridge
                                               frame cost
@@ -49,6 +54,8 @@ from urllib.parse import quote
 
 import numpy as np
 
+from msgs_py.anchors import ANCHOR_COLOUR
+
 from .skin import vertex_normals
 from .structures import structure_colours, structure_legend
 
@@ -63,6 +70,7 @@ _FORCE_RGBA = (255, 255, 255, 255)
 #: Length of a force arrow per newton [m/N]: 10 mN draws 1 mm.
 FORCE_ARROW_M_PER_N = 0.1
 _PIN_RGBA = (40, 220, 120, 255)
+_ANCHOR_RGBA = tuple(round(255 * c) for c in ANCHOR_COLOUR)
 _CUT_RGBA = (255, 255, 255, 255)
 
 
@@ -190,6 +198,7 @@ class RerunView:
         self._start = time.monotonic()
         self._version: int | None = None
         self.model = None
+        self._anchors: tuple | None = None  # anchors to log with the next frame (None: no change)
         batcher = rr.ChunkBatcherConfig.LOW_LATENCY() if mode in ("spawn", "serve") else None
         self.recording = rr.RecordingStream(application_id, recording_id=uuid.uuid4(),
                                             default_enabled=mode != "none", batcher_config=batcher)
@@ -332,11 +341,29 @@ class RerunView:
             if points is not None:
                 points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
                 rec.log(path, rr.Points3D(points, radii=rr.Radius.ui_points(8.0), colors=colour))
+        if self._anchors is not None:
+            self._log_anchors(self._anchors)
+            self._anchors = None
         if forces:
             self._log_forces(forces)
         for path, value in (("stats/step_ms", step_ms), ("stats/rate_hz", rate_hz), ("stats/bridge_ms", bridge_ms)):
             if value is not None and np.isfinite(value):
                 rec.log(path, rr.Scalars(float(value)))
+
+    def set_anchors(self, anchors) -> None:
+        """The sim's anchors to show (``anchors.Anchor``s; empty: none), logged with the next frame."""
+        self._anchors = tuple(anchors)
+
+    def _log_anchors(self, anchors) -> None:
+        rr, rec = self._rr, self.recording
+        if not anchors:
+            rec.log("heart/anchors", rr.Clear(recursive=False))
+            return
+        points = np.concatenate([anchor.points for anchor in anchors]).astype(np.float32)
+        # each point named by its anchor on hover, not written beside every dot
+        labels = [f"{anchor.anchor_id}: {anchor.why}" for anchor in anchors for _ in range(len(anchor.points))]
+        rec.log("heart/anchors", rr.Points3D(points, radii=rr.Radius.ui_points(4.0), colors=_ANCHOR_RGBA,
+                                             labels=labels, show_labels=False))
 
     def _log_forces(self, forces: dict[str, tuple[np.ndarray | None, np.ndarray]]) -> None:
         rr, rec = self._rr, self.recording

@@ -51,7 +51,7 @@ WEB_ROOT = Path(__file__).resolve().parent / "web"
 _CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                   ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml", ".png": "image/png"}
 _PAGE_FILES = ("index.html", "app.js", "style.css", "surface.js", "structures.js", "clip.js", "measure.js",
-               "slices.js", "xr.js")
+               "slices.js", "xr.js", "anchors.js")
 _THREE_DIR = "node_modules/three/build"
 _THREE_FILES = ("three.module.js", "three.core.js")
 _IMPORTMAP = re.compile(r"<script type=\"importmap\">(.*?)</script>", re.S)
@@ -210,6 +210,7 @@ class TouchServer:
         self._pose_frame: bytes | None = None
         self._status_text: str | None = None
         self._image_text: str | None = None
+        self._anchors_text: str | None = None
         self._image: tuple[str, bytes] | None = None  # (path, body) of the served image copy
         self._image_serial = 0
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -311,6 +312,13 @@ class TouchServer:
         self._image_text = text
         self._call(self._fan_text, text)
         return path
+
+    def send_anchors(self, version: int, anchors) -> None:
+        """Send the anchors to show (an ``anchors`` text frame, ``protocol.encode_anchors_text``) to
+        every client now and later; an empty ``anchors``: none."""
+        text = protocol.encode_anchors_text(version, anchors)
+        self._anchors_text = text
+        self._call(self._fan_text, text)
 
     def send_poses(self, version: int, positions: np.ndarray, orientations: np.ndarray) -> None:
         """Send particle poses; each client gets only the latest (never blocks, never queues)."""
@@ -545,8 +553,9 @@ class TouchServer:
                     "max_messages_per_s": self.max_messages_per_s}))
         if self._status_text is not None:
             client.texts.append(self._status_text)
-        if self._image_text is not None:
-            client.texts.append(self._image_text)
+        for text in (self._image_text, self._anchors_text):
+            if text is not None:
+                client.texts.append(text)
         self._give_model(client, self._model_frames)
         client.pose = self._pose_frame
         client.wake.set()

@@ -2,9 +2,11 @@
 // bones siblings) and sends touches, pins and cuts to the bridge over a WebSocket.
 // Wire format: touch_bridge/protocol.py (and docs/touch_page.md).  Each capability beyond
 // pull / pin / cut has its own module: structures.js (the structure panel), clip.js (clip
-// planes and their caps), measure.js (distances), slices.js (the image), xr.js (VR);
-// surface.js skins the surface on the CPU for the page's own picks.
+// planes and their caps), measure.js (distances), slices.js (the image), xr.js (VR),
+// anchors.js (where the sim holds the heart); surface.js skins the surface on the CPU for the
+// page's own picks.
 import * as THREE from 'three';
+import { AnchorDots } from './anchors.js';
 import { Clipping, parseCaps } from './clip.js';
 import { Measurements } from './measure.js';
 import { Slices } from './slices.js';
@@ -95,6 +97,8 @@ const slices = new Slices({
   colourOfFace: (f) => (structures.table[structures.faces[f]] || structures.table[0]).color,
   heartBox: () => (model ? model.geometry.boundingBox : null),
 });
+
+const simAnchors = new AnchorDots({ scene }); // the sim's anchors ("anchor" in this file is a material point)
 
 function storageOrNull() {
   try { return window.localStorage; } catch { return null; } // a sandboxed page has none
@@ -261,6 +265,7 @@ function buildModel(buffer) {
   if (first) fitView();
   measure.setModel(version, V, view.size * 0.03);
   slices.fit(); // the slices span this heart's box (an image that came first spans the scan)
+  simAnchors.setModel(version);
   if (clip.planes.length || structures.anyHidden()) sendView(); // the bridge makes this model's caps
   counters.models++;
   modelTimes.built = Date.now();
@@ -317,7 +322,7 @@ let serverTouches = false; // once the bridge reports touches, its word wins ove
 
 const ownIds = new Set(); // touch ids this page sent (the bridge reports them with a client prefix)
 
-function showServerTouches(touches) {
+function showServerTouches(touches, anchorsMilliNewton) {
   serverTouches = true;
   const seen = new Set();
   for (const touch of touches) {
@@ -331,19 +336,23 @@ function showServerTouches(touches) {
     markers.get(key).own = own;
   }
   for (const id of [...markers.keys()]) if (!seen.has(id)) dropMarker(id);
-  showForces(touches);
+  showForces(touches, anchorsMilliNewton);
 }
 
-// The sim's reaction force of each touch and pin, as the bridge reports it (mN).
+// The sim's reaction force of each touch and pin, and the anchors' together, as the bridge
+// reports them (mN).
 const forcesBox = document.getElementById('forces');
 
-function showForces(touches) {
+function showForces(touches, anchorsMilliNewton) {
   const lines = [];
   for (const touch of touches) {
     if (typeof touch.force_mN !== 'number' || !Number.isFinite(touch.force_mN)) continue;
     const full = String(touch.id);
     const name = ownIds.has(full.slice(full.lastIndexOf('/') + 1)) ? 'your touch' : full;
     lines.push(`${touch.pinned ? 'pin' : 'touch'} ${name}: ${touch.force_mN.toFixed(1)} mN`);
+  }
+  if (typeof anchorsMilliNewton === 'number' && Number.isFinite(anchorsMilliNewton)) {
+    lines.push(`anchors: ${anchorsMilliNewton.toFixed(1)} mN`);
   }
   forcesBox.textContent = lines.join('\n');
   forcesBox.style.whiteSpace = 'pre';
@@ -397,9 +406,11 @@ function onText(text) {
   if (message.type === 'welcome') { clientId = message.client; if (message.limits) limits = message.limits; }
   else if (message.type === 'status') {
     if (typeof message.text === 'string') statusText = message.text;
-    if (Array.isArray(message.touches)) showServerTouches(message.touches);
+    if (Array.isArray(message.touches)) showServerTouches(message.touches, message.anchors_mN);
   } else if (message.type === 'image') {
     slices.onMessage(message);
+  } else if (message.type === 'anchors') {
+    simAnchors.onMessage(message);
   } else if (message.type === 'error') {
     counters.errors++;
     lastError = String(message.reason);
@@ -806,6 +817,7 @@ window.__palpate = {
     meshes: () => (model ? model.meshes.map((m) => ({ row: m.userData.row, visible: m.visible,
                                                       faces: m.geometry.index.count / 3 })) : []),
   },
+  anchors: { state: () => simAnchors.state(), forcesText: () => forcesBox.textContent },
   xr: {
     state: () => xr.state(),
     refresh: () => xr.refresh(),
