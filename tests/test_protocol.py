@@ -27,6 +27,8 @@ def model():
 
 @pytest.mark.parametrize("message", [
     {"type": "hello", "viewport": [800, 600]},
+    {"type": "hello", "viewport": [800, 600], "acks": True},
+    {"type": "ack", "serial": 4294967295},
     {"type": "touch", "phase": "down", "id": "s1-1-0", "x": 10, "y": 20.5, "camera": CAMERA},
     {"type": "touch", "phase": "move", "id": "s1-1-0", "x": -3.0, "y": 620.0, "camera": CAMERA},
     {"type": "touch", "phase": "up", "id": "s1-1-0"},
@@ -103,6 +105,11 @@ MALFORMED = {
     "pin without id": (_dump({"type": "pin"}), "missing field 'id'"),
     "hello without viewport": (_dump({"type": "hello"}), "missing field 'viewport'"),
     "hello negative viewport": (_dump({"type": "hello", "viewport": [-1, 5]}), "viewport"),
+    "hello acks not bool": (_dump({"type": "hello", "viewport": [8, 6], "acks": 1}), "acks"),
+    "ack without serial": (_dump({"type": "ack"}), "serial"),
+    "ack serial float": (_dump({"type": "ack", "serial": 1.5}), "serial"),
+    "ack serial negative": (_dump({"type": "ack", "serial": -1}), "serial"),
+    "ack serial bool": (_dump({"type": "ack", "serial": True}), "serial"),
     "cut one point": (_dump({"type": "cut", "points": [[1, 2]], "camera": CAMERA}), "at least 2"),
     "cut no points": (_dump({"type": "cut", "camera": CAMERA}), "missing field 'points'"),
     "cut points not list": (_dump({"type": "cut", "points": "12", "camera": CAMERA}), "at least 2"),

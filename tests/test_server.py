@@ -343,6 +343,26 @@ def test_slow_client_does_not_block_send_poses(server):
         assert slow.protocol is not None
 
 
+def test_a_page_that_acks_has_at_most_two_pose_frames_on_the_way(server, inbox):
+    """A slow page with acks gets only the newest poses, never a backlog in the sockets (behind
+    which the keepalive ping timed out and dropped it); its acks do not reach the bridge."""
+    positions, orientations = np.zeros((50, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (50, 1))
+    with _ws(server) as ws:
+        ws.send(json.dumps({"type": "hello", "viewport": [800, 600], "acks": True}))
+        _texts(ws, "welcome")
+        assert inbox.next()[1]["acks"] is True
+        for _ in range(100):  # while the page takes none in
+            server.send_poses(3, positions, orientations)
+        wait_for(lambda: server.stats["poses_superseded"] >= 97, what="the slot to take the rest")
+        first = [protocol.decode_pose_frame(ws.recv(timeout=5))[1] for _ in range(protocol.POSES_IN_FLIGHT)]
+        with pytest.raises(TimeoutError):
+            ws.recv(timeout=0.5)  # nothing more until an ack
+        ws.send(json.dumps({"type": "ack", "serial": first[0]}))
+        assert protocol.decode_pose_frame(ws.recv(timeout=5))[1] == 100  # the newest, not the next
+        assert server.stats["poses_sent"] == protocol.POSES_IN_FLIGHT + 1
+        assert inbox.messages.empty()
+
+
 def test_max_clients(inbox):
     with TouchServer(max_clients=2) as server:
         with _ws(server) as a, _ws(server) as b:

@@ -2,13 +2,22 @@
 
 Page -> bridge (text frames, UTF-8 JSON objects, one message per frame)::
 
-    {"type": "hello", "viewport": [w, h]}
+    {"type": "hello", "viewport": [w, h], "acks": bool}
+    {"type": "ack", "serial": n}
     {"type": "touch", "phase": "down"|"move"|"up"|"cancel", "id": str,
      "x": px, "y": px, "camera": {"p": [3], "q": [4], "fov": deg, "w": px, "h": px}}
     {"type": "pin", "id": str}        {"type": "unpin", "id": str}
     {"type": "clear_pins"}
     {"type": "cut", "points": [[x, y], ...], "camera": {...}}
     {"type": "view", "clip": [[nx, ny, nz, c], ...], "hidden": [label, ...]}
+
+``hello`` with ``acks`` true asks for pose flow control: the page acks each pose frame it
+takes in (``ack`` with the frame's serial), and the server keeps at most
+``POSES_IN_FLIGHT`` unacked pose frames on the way to it, the newest waiting in its slot.
+Without it a page that takes poses in slower than they come (software WebGL on a loaded
+machine: 2 a second) has seconds of them queued in the sockets' buffers: it shows old
+poses, and the server's keepalive ping waits behind them until the connection is dropped.
+The server handles ``ack`` itself; it does not reach the bridge.
 
 ``view`` says what the page shows, so that a touch cannot grab what it does not: up to
 ``MAX_CLIP_PLANES`` clip planes of the model's *rest* frame (kept where ``n . x + c >= 0``;
@@ -129,7 +138,9 @@ MAX_VIEWPORT_PX = 16384.0
 MAX_PIXEL = 1.0e5
 
 TOUCH_PHASES = ("down", "move", "up", "cancel")
-MESSAGE_TYPES = ("hello", "touch", "pin", "unpin", "clear_pins", "cut", "view")
+MESSAGE_TYPES = ("hello", "ack", "touch", "pin", "unpin", "clear_pins", "cut", "view")
+#: Unacked pose frames a page that asked for acks has on the way at most.
+POSES_IN_FLIGHT = 2
 
 _ID_PATTERN = re.compile(r"[A-Za-z0-9_.:\-]+")
 _MODEL_HEADER = struct.Struct("<4s7I")
@@ -273,7 +284,15 @@ def parse_client_message(text: str | bytes) -> dict:
         viewport = _vector(message["viewport"], 2, "viewport")
         if not all(0.0 < side <= MAX_VIEWPORT_PX for side in viewport):
             raise ValueError(f"message: viewport must be in (0, {MAX_VIEWPORT_PX:g}] px")
-        return {"type": "hello", "viewport": viewport}
+        acks = message.get("acks", False)
+        if not isinstance(acks, bool):
+            raise ValueError("message: hello 'acks' must be true or false")
+        return {"type": "hello", "viewport": viewport, "acks": acks}
+    if kind == "ack":
+        serial = message.get("serial")
+        if isinstance(serial, bool) or not isinstance(serial, int) or not 0 <= serial < 2**32:
+            raise ValueError("message: ack 'serial' must be an integer in [0, 2**32)")
+        return {"type": "ack", "serial": serial}
     # cut
     if "points" not in message:
         raise ValueError("message: missing field 'points'")
@@ -486,6 +505,11 @@ def encode_pose_frame(version: int, positions: np.ndarray, orientations: np.ndar
                                time.time() if stamp is None else float(stamp))
     return b"".join([header, np.ascontiguousarray(positions, dtype="<f4").tobytes(),
                      np.ascontiguousarray(orientations, dtype="<f4").tobytes()])
+
+
+def pose_frame_serial(frame: bytes) -> int:
+    """The serial of a pose frame (:func:`encode_pose_frame`), read from its header."""
+    return _POSE_HEADER.unpack_from(frame)[3]
 
 
 def decode_pose_frame(frame: bytes) -> tuple[int, int, float, np.ndarray, np.ndarray]:

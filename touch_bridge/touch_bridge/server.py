@@ -124,10 +124,15 @@ class _Client:
         self.pose: bytes | None = None
         self.frames: dict[bytes, bytes] = {}  # this client's own binary frames, latest per magic
         self.texts: deque[str] = deque(maxlen=64)
+        self.acks = False  # the page acks pose frames (protocol: hello "acks")
+        self.in_flight: set[int] = set()  # serials of the pose frames sent and not yet acked
         self.rate = rate
         self.tokens = 2.0 * rate
         self.stamp = time.monotonic()
         self.error_tokens = 5.0
+
+    def may_send_pose(self) -> bool:
+        return self.pose is not None and (not self.acks or len(self.in_flight) < protocol.POSES_IN_FLIGHT)
 
     def allow(self) -> bool:
         now = time.monotonic()
@@ -588,6 +593,13 @@ class TouchServer:
             self._refuse_message(client, error)
             return
         self.stats["messages"] += 1
+        if message["type"] == "ack":  # flow control, the server's own business
+            client.in_flight.discard(message["serial"])
+            client.wake.set()
+            return
+        if message["type"] == "hello":
+            client.acks = message["acks"]
+            client.in_flight.clear()
         if self.on_message is not None:
             try:
                 self.on_message(client.id, message)
@@ -616,15 +628,17 @@ class TouchServer:
                 # caps: the page draws the model without them) in turns -- a slow page, whose pose
                 # slot is full again by the time a frame is out, still gets them
                 pose_last = False
-                while client.model is not None or client.texts or client.pose is not None or client.frames:
+                while client.model is not None or client.texts or client.may_send_pose() or client.frames:
                     others = bool(client.frames)
                     if client.texts:
                         await connection.send(client.texts.popleft())
                     elif client.model is not None:
                         frame, client.model = client.model, None
                         await connection.send(frame)
-                    elif client.pose is not None and not (others and pose_last):
+                    elif client.may_send_pose() and not (others and pose_last):
                         frame, client.pose = client.pose, None
+                        if client.acks:
+                            client.in_flight.add(protocol.pose_frame_serial(frame))
                         await connection.send(frame)
                         self.stats["poses_sent"] += 1
                         pose_last = True

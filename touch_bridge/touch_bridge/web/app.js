@@ -379,7 +379,8 @@ function connect() {
   socket.onopen = () => {
     connected = true;
     backoff = 250;
-    send({ type: 'hello', viewport: [canvas.clientWidth, canvas.clientHeight] });
+    // acks: the bridge keeps only a frame or two of poses on the way (protocol.py says why)
+    send({ type: 'hello', viewport: [canvas.clientWidth, canvas.clientHeight], acks: true });
     if (clip.planes.length || structures.anyHidden()) sendView();
     showStatus();
   };
@@ -423,7 +424,13 @@ function onBinary(buffer) {
   if (buffer.byteLength < 8) return;
   const magic = new DataView(buffer).getUint32(0, true);
   if (magic === MODEL_MAGIC) buildModel(buffer);
-  else if (magic === POSE_MAGIC) applyPoses(buffer);
+  else if (magic === POSE_MAGIC) {
+    applyPoses(buffer);
+    // not counted in `sent` (the page's own messages)
+    if (socket && socket.readyState === WebSocket.OPEN) {
+      socket.send(JSON.stringify({ type: 'ack', serial: new DataView(buffer).getUint32(12, true) }));
+    }
+  }
   else if (magic === STRUCTURES_MAGIC) onStructures(buffer);
   else if (magic === CAP_MAGIC) { const caps = parseCaps(buffer); if (caps) clip.applyCaps(caps); }
 }
