@@ -49,7 +49,7 @@ from msgs_py.node_params import parameter_descriptor
 from msgs_py.process import spin_node
 from msgs_py.values import Stroke, TouchEvent
 
-from . import raycast
+from . import raycast, skin
 from .bridge_core import BridgeCore
 from .rerun_view import RerunView
 from .script import load_script
@@ -280,6 +280,7 @@ class BridgeNode(Node):
             self.create_timer(values["keep_alive_s"], self.send_keep_alives)
 
         if self.server is not None:
+            threading.Thread(target=skin.preload, name="bridge-preload-skin", daemon=True).start()
             self.server.start()
             self.get_logger().info(f"touch page: {self.server.url}")
         if self.image is not None:

@@ -17,8 +17,15 @@ import numpy as np
 from dual_model_sim import skinning
 from dual_model_sim.skinning import Skinner, vertex_normals
 
-__all__ = ["SkinnerLike", "top_k_weights", "quat_rotate", "vertex_normals", "NumpySkinner",
+__all__ = ["SkinnerLike", "preload", "top_k_weights", "quat_rotate", "vertex_normals", "NumpySkinner",
            "make_skinner"]
+
+
+def preload() -> None:
+    """Load the kernel of the page's weights (:func:`top_k_weights`): the first call in a process
+    takes ~2 s here (numba's start and its cache), and the model frame waits for it.  The bridge
+    node calls this on a thread at its start, so that its first model reaches the page at once."""
+    skinning.top_k_weights(np.array([0, 1]), np.array([0]), np.array([1.0], dtype=np.float32), 4)
 
 
 class SkinnerLike(Protocol):
