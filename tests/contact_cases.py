@@ -426,7 +426,7 @@ def _unfold(solution: fem_contact.ContactSolution, case: ContactCase) -> fem_con
 
 def _code(path: Path) -> bytes:
     """The module's syntax tree less its docstrings: what the FE computes, not how it is described."""
-    tree = ast.parse(path.read_text())
+    tree = ast.parse(path.read_text(encoding="utf-8"))
     for node in ast.walk(tree):
         if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef)) and ast.get_docstring(node) is not None:
             node.body = node.body[1:] or [ast.Pass()]

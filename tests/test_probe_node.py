@@ -34,8 +34,9 @@ HOVER, PRESS = RADIUS + 1e-3, RADIUS - 1e-3
 
 def make_sim(ros):
     # A tether holds the free body in place: a probe pushes, and an unheld body would drift away.
+    # (The node's default anchors would hold this 14 mm blob by its bump, where the probe presses.)
     node = SimNode(context=ros.context, simulation_factory=simulation_factory(), parameter_overrides=[
-        Parameter("rate_hz", value=30.0), Parameter("state_dir", value=""),
+        Parameter("rate_hz", value=30.0), Parameter("state_dir", value=""), Parameter("solver.anchor", value="none"),
         Parameter("solver.tether", value=True), Parameter("solver.tether_compliance", value=1e-3)])
     return ros.add(node)
 
