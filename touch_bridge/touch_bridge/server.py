@@ -60,7 +60,7 @@ _LOOPBACK_NAMES = ("localhost",)
 IMAGE_SEND_TIMEOUT_S = 120.0
 #: The image copy is served in parts of this size, ``/image/<n>/<part>``: websockets answers a
 #: plain-HTTP request inside its opening handshake, which ``open_timeout`` (5 s) bounds, so a
-#: body the reader takes longer over is cut off -- a loaded machine's page took a 12 MB CT in
+#: body the reader takes longer over is cut off -- a loaded machine's page took a 15.7 MB CT in
 #: over 5 s and never got it.  1 MiB in 5 s asks for 0.2 MB/s.
 IMAGE_PART_BYTES = 1 << 20
 
