@@ -5,7 +5,8 @@ TouchServer serving the page, the simulation core, and a BridgeCore between them
 go in as page messages (``BridgeCore.on_page_message``) and the sim's forces as
 ``BridgeCore.on_force``, the bridge node's paths, so the page draws what it draws live.
 
-- ``docs/img/touch_page.png``: pulled by one touch and held by a pin, the forces in mN;
+- ``docs/img/touch_page.png``: held where the body holds it (the sim's anchors, ``anchor:
+  auto`` as the sim node runs), pulled by one touch and held by a pin, the forces in mN;
 - ``docs/img/touch_page_inside.png``: clipped open (the cap in each structure's colour), the
   axial slice of the image with the mesh's outline and the inset, a measurement, the panel;
 - ``docs/img/touch_page_vr.png``: the emulated headset's view (IWER) with a controller pulling.
@@ -34,6 +35,8 @@ for folder in ("touch_bridge", "dual_model_builder", "dual_model_sim", "msgs_py"
 
 from browser_helpers import PageBridge, chromium, missing_reason, open_page, wait_frames  # noqa: E402
 from page_models import CT_LABELS, MMWHS_LABELS, synthetic_ct  # noqa: E402
+from dual_model_sim.params import SolverParams  # noqa: E402
+from msgs_py.anchors import AnchorMarker  # noqa: E402
 from touch_bridge.camera import Camera  # noqa: E402
 from touch_bridge.mapping import TouchMapper  # noqa: E402
 from touch_bridge.server import WEB_ROOT  # noqa: E402
@@ -64,6 +67,14 @@ def surface_pixel(mapper: TouchMapper, camera: Camera, pixel: np.ndarray) -> np.
     raise RuntimeError(f"no surface near pixel {pixel}")
 
 
+def show_anchors(bridge: PageBridge) -> None:
+    """The sim's anchors to the bridge as the sim node publishes them (``msgs_py.anchors``)."""
+    sim, reasons = bridge.sim, bridge.sim.anchor_reasons()
+    bridge.core.on_anchors(bridge.model.version, [
+        AnchorMarker(anchor_id, bridge.model.particles[state.particles], reasons.get(anchor_id, "anchored"))
+        for anchor_id, state in sorted(sim.anchors.items(), key=lambda item: int(item[0][len("anchor"):]))])
+
+
 def pull_and_pin(bridge: PageBridge, page, steps: int) -> None:
     """One touch pulls the heart's right side out, one pin holds its left: the page's messages."""
     core, model = bridge.core, bridge.model
@@ -88,6 +99,8 @@ def pull_and_pin(bridge: PageBridge, page, steps: int) -> None:
         core.on_force(touch_id, force)
     bridge.step(1)
     page.wait_for_function("() => window.__palpate.stats().markers == 2 && !document.getElementById('forces').hidden")
+    if core.anchors_shown():
+        page.wait_for_function("() => window.__palpate.anchors.forcesText().includes('anchors')")
 
 
 def shoot(page, path: Path) -> None:
@@ -122,6 +135,7 @@ def vr_view(page, bridge: PageBridge) -> None:
         const iwer = await import('/__test__/iwer.module.js');
         const device = new iwer.XRDevice(iwer.metaQuest3);
         device.installRuntime({ forceInstall: true });
+        device.position.set(0, 1.40, 0.05); // eyes a little above the heart (0.55 m ahead, at 1.35 m)
         window.__iwer = device;
         return await window.__palpate.xr.refresh();
     }""")
@@ -157,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
           f"({time.perf_counter() - started:.1f} s)")
     with tempfile.TemporaryDirectory() as tmp, chromium() as browser:
         image = str(synthetic_ct(CT_LABELS, Path(tmp) / "ct_1002_synthetic.nii")) if kind == "ct" else None
-        with PageBridge(model, sim=True, image=image) as bridge:
+        with PageBridge(model, sim=True, image=image, sim_params=SolverParams(anchor="auto")) as bridge:
+            show_anchors(bridge)
             page = open_page(browser, bridge.url, width=args.width, height=args.height)
             pull_and_pin(bridge, page, args.steps)
             shoot(page, args.out_dir / "touch_page.png")

@@ -113,7 +113,8 @@ class PageBridge:
     times and sends each pose frame through the core to the page, as the node set does at 60 Hz.
     """
 
-    def __init__(self, model, *, sim: bool = False, image: str | None = None, **server_options) -> None:
+    def __init__(self, model, *, sim: bool = False, image: str | None = None, sim_params=None,
+                 **server_options) -> None:
         import numpy as np
 
         from touch_bridge.bridge_core import BridgeCore
@@ -131,7 +132,7 @@ class PageBridge:
         if sim:
             from dual_model_sim.solver import Simulation
 
-            self.sim = Simulation(model)
+            self.sim = Simulation(model, sim_params)
         self._identity = np.tile([0.0, 0.0, 0.0, 1.0], (model.n_particles, 1))
         self.image = None
         self.logged: list[str] = []

@@ -7,7 +7,19 @@
 
 import * as THREE from 'three';
 
-const DOT_PX = 5;
+const DOT_PX = 7;
+
+/** A round dot (the points are squares otherwise): white disc on clear, alpha-tested. */
+function discTexture(side = 32) {
+  const texels = new Uint8Array(side * side * 4);
+  for (let j = 0; j < side; j++) for (let i = 0; i < side; i++) {
+    const inside = Math.hypot(i + 0.5 - side / 2, j + 0.5 - side / 2) <= side / 2 - 1;
+    texels.set(inside ? [255, 255, 255, 255] : [0, 0, 0, 0], 4 * (j * side + i));
+  }
+  const texture = new THREE.DataTexture(texels, side, side);
+  texture.needsUpdate = true;
+  return texture;
+}
 
 function isPoint(p) {
   return Array.isArray(p) && p.length === 3 && p.every((v) => typeof v === 'number' && Number.isFinite(v));
@@ -35,7 +47,7 @@ export class AnchorDots {
     this.dots = null;      // THREE.Points of the shown anchors
     this.problem = '';
     this.material = new THREE.PointsMaterial({ color: 0x8c99ad, size: DOT_PX, sizeAttenuation: false,
-                                               depthTest: false, transparent: true, opacity: 0.95 });
+                                               depthTest: false, map: discTexture(), alphaTest: 0.5 });
   }
 
   onMessage(message) {

@@ -356,6 +356,8 @@ function showForces(touches, anchorsMilliNewton) {
   }
   forcesBox.textContent = lines.join('\n');
   forcesBox.style.whiteSpace = 'pre';
+  // below the toolbar, which wraps (the status onto a second row) on a narrow screen
+  forcesBox.style.top = `${document.getElementById('toolbar').getBoundingClientRect().bottom + 6}px`;
   forcesBox.hidden = lines.length === 0;
 }
 
