@@ -354,12 +354,18 @@ def test_a_page_that_acks_has_at_most_two_pose_frames_on_the_way(server, inbox):
         for _ in range(100):  # while the page takes none in
             server.send_poses(3, positions, orientations)
         wait_for(lambda: server.stats["poses_superseded"] >= 97, what="the slot to take the rest")
-        first = [protocol.decode_pose_frame(ws.recv(timeout=5))[1] for _ in range(protocol.POSES_IN_FLIGHT)]
-        with pytest.raises(TimeoutError):
-            ws.recv(timeout=0.5)  # nothing more until an ack
-        ws.send(json.dumps({"type": "ack", "serial": first[0]}))
-        assert protocol.decode_pose_frame(ws.recv(timeout=5))[1] == 100  # the newest, not the next
-        assert server.stats["poses_sent"] == protocol.POSES_IN_FLIGHT + 1
+        got = []  # what arrives before any ack: one or two frames, however the sends and the writer interleave
+        while True:
+            try:
+                got.append(protocol.decode_pose_frame(ws.recv(timeout=1.0))[1])
+            except TimeoutError:
+                break
+        assert 1 <= len(got) <= protocol.POSES_IN_FLIGHT, got
+        if got[-1] != 100:  # the newest waits in the slot for an ack
+            ws.send(json.dumps({"type": "ack", "serial": got[0]}))
+            got.append(protocol.decode_pose_frame(ws.recv(timeout=5))[1])
+        assert got[-1] == 100  # the newest, not the next
+        assert server.stats["poses_sent"] == len(got)
         assert inbox.messages.empty()
 
 
