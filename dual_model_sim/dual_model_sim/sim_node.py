@@ -50,7 +50,7 @@ from dual_model_sim.params import SolverParams
 from dual_model_sim.session import Frame, PinsFile, SimSession, StepPacer
 from dual_model_sim.solver import Simulation, warm_up
 from msgs_py import codecs, diagnostics, names, probes, qos
-from msgs_py.anchors import AnchorMarker, anchors_to_msg
+from msgs_py.anchors import ANCHOR_PREFIX, AnchorMarker, anchors_to_msg
 from msgs_py.diagnostics import BadInputLog, Level
 from msgs_py.model_file import DualModel
 from msgs_py.node_params import parameter_descriptor as _descriptor
@@ -438,7 +438,7 @@ class SimNode(Node):
         rest = np.asarray(sim.model.particles, dtype=np.float64)
         self._anchors_pub.publish(anchors_to_msg(version, [
             AnchorMarker(anchor_id, rest[state.particles], reasons.get(anchor_id, "anchored"))
-            for anchor_id, state in sorted(sim.anchors.items(), key=lambda item: int(item[0][len("anchor"):]))],
+            for anchor_id, state in sorted(sim.anchors.items(), key=lambda item: int(item[0][len(ANCHOR_PREFIX):]))],
             stamp=stamp, frame_id=self._frame_id))
 
     def _publish_keyframe(self, frame: Frame) -> None:

@@ -50,7 +50,7 @@ from msgs_py.model_file import DualModel
 from . import kernels, materials, threads as _threads
 from msgs_py.values import is_reserved_id as _reserved
 
-from .anchors import PERICARDIUM_ID, Anchor, SurfaceSupport, find_anchors, is_anchor_id, surface_support
+from .anchors import ANCHOR_PREFIX, PERICARDIUM_ID, Anchor, SurfaceSupport, find_anchors, is_anchor_id, surface_support
 from .contact import ProbeSet
 from .groups import (DENSITY_KG_M3, SHAPE_CALIBRATION, _voxel_offsets, build_groups, group_extents,  # noqa: F401
                      group_moduli, particle_mass_and_moments, particle_order, rigid_shape_error,
@@ -280,7 +280,7 @@ class Simulation:
     def anchor_reasons(self) -> dict[str, str]:
         """Anchor id -> what the rule found there (``"cut end at the image's border (+k), 158 mm²"``)."""
         found = self._found_anchors or []
-        return {f"anchor{n}": a.why for n, a in enumerate(found) if f"anchor{n}" in self._touches}
+        return {f"{ANCHOR_PREFIX}{n}": a.why for n, a in enumerate(found) if f"{ANCHOR_PREFIX}{n}" in self._touches}
 
     @property
     def pericardium(self) -> TouchState | None:
@@ -301,24 +301,21 @@ class Simulation:
             if self._support is None:
                 self._support = surface_support(self.model)
             support = self._support
-            rest = self._rest_model[support.particles]
-            centre = rest.mean(axis=0)
             spring = params.pericardium_stiffness * support.areas  # N/m
-            shares = spring / (self._mass_model[support.particles]
-                               * self._link_stiffness[self._rank[support.particles]])
-            self._touches[PERICARDIUM_ID] = TouchState(
-                touch_id=PERICARDIUM_ID, particles=support.particles, offsets=np.zeros((len(rest), 3)),
-                anchor_rest=centre, target=centre.copy(), active=False, pinned=True, goals=rest - centre,
-                shares=shares)
+            self._rest_pin(PERICARDIUM_ID, support.particles, spring / (
+                self._mass_model[support.particles] * self._link_stiffness[self._rank[support.particles]]))
         if self._found_anchors is None:
             self._found_anchors = find_anchors(self.model)
         for n, anchor in enumerate(self._found_anchors):
-            rest = self._rest_model[anchor.particles]
-            centre = rest.mean(axis=0)
-            self._touches[f"anchor{n}"] = TouchState(
-                touch_id=f"anchor{n}", particles=anchor.particles.astype(np.int32),
-                offsets=np.zeros((len(rest), 3)), anchor_rest=centre, target=centre.copy(),
-                active=False, pinned=True, goals=rest - centre)
+            self._rest_pin(f"{ANCHOR_PREFIX}{n}", anchor.particles)
+
+    def _rest_pin(self, touch_id: str, particles: np.ndarray, shares: np.ndarray | None = None) -> None:
+        """A pin holding each of ``particles``' centres at its rest position (links of ``shares``)."""
+        rest = self._rest_model[particles]
+        centre = rest.mean(axis=0)
+        self._touches[touch_id] = TouchState(
+            touch_id=touch_id, particles=np.asarray(particles, dtype=np.int32), offsets=np.zeros((len(rest), 3)),
+            anchor_rest=centre, target=centre.copy(), active=False, pinned=True, goals=rest - centre, shares=shares)
 
     def set_state(self, positions: np.ndarray, orientations: np.ndarray, *,
                   velocities: np.ndarray | None = None,
