@@ -11,6 +11,7 @@ Prints two tables and writes JSON to bench/results/palpation.json:
     .venv/bin/python bench/palpation.py                 # block, R 3/5/8 mm, 1 and 2 mm, nu 0.45/0.49
     .venv/bin/python bench/palpation.py --quick         # block, R 5 mm, 1 mm, nu 0.45
     .venv/bin/python bench/palpation.py --heart         # the MM-WHS 1002 LV wall too (needs ../shared/data)
+    .venv/bin/python bench/palpation.py --lump          # and the phantom's lump map against FE (item 4)
 """
 
 from __future__ import annotations
@@ -96,10 +97,26 @@ def frame_times(rounds: int = 5, frames: int = 40) -> dict:
     return {k: float(np.min(v)) for k, v in best.items()}
 
 
+def lump_table() -> dict:
+    """The phantom's lump map (tests/palpation_map.py) against FE contact at its peak and controls."""
+    import palpation_map
+    lump = palpation_map.lump_rows()
+    print(f"\nlump map ({lump['presses']} presses, {lump['particles']} particles, R {lump['radius_mm']:.0f} mm, "
+          f"{lump['depth_mm']:.0f} mm deep, {lump['seconds_per_press']:.1f} s a press):")
+    print(f"  peak {lump['sim_peak_n_per_m']:.2f} N/m, {lump['peak_offset_mm']:.2f} mm from the inclusion's "
+          f"projection (target <= 3 mm); FE at the peak {lump['fe_peak_n_per_m']:.2f} N/m")
+    print(f"  contrast sim {lump['sim_contrast']:.3f}, FE {lump['fe_contrast']:.3f}: "
+          f"ratio {lump['contrast_ratio']:.3f} (target 0.8-1.2); without the inclusion's material "
+          f"{lump['sim_contrast_fe_points_without_material']:.3f}")
+    return lump
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--heart", action="store_true")
+    parser.add_argument("--lump", action="store_true", help="the lump map against FE contact too (minutes)")
+    parser.add_argument("--no-frames", action="store_true", help="skip the frame-time table")
     args = parser.parse_args()
     radii, depths, nus = ((5,), (1,), (0.45,)) if args.quick else ((3, 5, 8), (1, 2), (0.45, 0.49))
     cases = [contact_cases.block()]
@@ -123,13 +140,17 @@ def main() -> int:
                         mark = "" if row["in_scope"] else "  (spacing > R)"
                         print(f"{case.name:10s} {radius:5.0f} {depth:5.0f} {nu:5.2f} {particles:5d} {s / MM:8.2f} "
                               f"{force * 1e3:8.2f} {fe * 1e3:8.2f} {force / fe:6.2f} {frames:6d}{mark}", flush=True)
-    times = frame_times()
-    print("\n2 100-particle block, step ms (best of 5 rounds x 40, alternating):")
-    for k, ms in times.items():
-        print(f"  {k} probes: {ms:6.3f} ms  ({ms / times[0]:.2f}x no probe)")
+    result = {"rows": rows}
+    if args.lump:
+        result["lump"] = lump_table()
+    if not args.no_frames:
+        times = result["frame_ms"] = frame_times()
+        print("\n2 100-particle block, step ms (best of 5 rounds x 40, alternating):")
+        for k, ms in times.items():
+            print(f"  {k} probes: {ms:6.3f} ms  ({ms / times[0]:.2f}x no probe)")
     out = ROOT / "bench" / "results"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "palpation.json").write_text(json.dumps({"rows": rows, "frame_ms": times}, indent=1))
+    (out / "palpation.json").write_text(json.dumps(result, indent=1))
     return 0
 
 

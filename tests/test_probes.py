@@ -88,7 +88,7 @@ def test_a_probe_pushes_into_the_surface_and_holds_it_there():
     assert abs(force[2]) > 2 * np.linalg.norm(force[:2])
     # the skinned surface stands off by the sub-particle depth (docs/simulation.md, "Probes")
     depth = sim.probes["p"].local_depth
-    assert 0.0 <= depth < 0.6 * MM
+    assert 0.0 <= depth < 0.8 * MM
     assert surface_gap(sim, tip, 5 * MM - depth).min() > -0.02 * MM  # no vertex inside it
     # between the vertices a flat triangle reaches in by its sagitta (the block's are ~4 mm)
     distance = sim.probe_surface_distance("p")
@@ -293,15 +293,20 @@ def test_a_stretched_bar_narrows_by_poissons_ratio(poisson_ratio):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("poisson_ratio", [0.45, 0.49])
-def test_the_block_pressed_by_a_sphere_is_within_20_percent_of_fe_contact(poisson_ratio):
+@pytest.mark.parametrize("radius_mm, poisson_ratio", [(5, 0.45), (5, 0.49), (3, 0.45)])
+def test_the_block_pressed_by_a_sphere_is_within_20_percent_of_fe_contact(radius_mm, poisson_ratio):
+    # Fails without the fine contact surface (contact_surface.py: a 3 mm sphere read 0.43-0.56 x FE
+    # on the reduced mesh's vertices alone) or without the sub-particle compliance (1.2-1.8 x FE).
     case = contact_cases.block()
-    radius, depth = 5 * MM, 1 * MM
+    radius, depth = radius_mm * MM, 1 * MM
     reference = case.fem_force(radius, depth, poisson_ratio).force
-    # mean spacing 2.5 and 1.75 mm; at 600 (3.8 mm) it reads 24 % low (docs/simulation.md)
+    # mean spacing 2.5 and 1.75 mm, at most the radius (docs/simulation.md, "Probes")
+    simulated = {}
     for particles in (2100, 6000):
         sim = held_block(particles, poisson_ratio=poisson_ratio)
         tip = press(sim, radius, depth, frames=300)
         assert np.allclose(tip, TOP + np.array([0, 0, radius - depth]))
-        simulated = -sim.probe_force("p")[2]
-        assert simulated == pytest.approx(reference, rel=0.2), (particles, simulated, reference)
+        simulated[particles] = -sim.probe_force("p")[2]
+        assert simulated[particles] == pytest.approx(reference, rel=0.2), (particles, simulated, reference)
+    # and the two counts within 15 % of each other
+    assert simulated[2100] == pytest.approx(simulated[6000], rel=0.15), simulated

@@ -4,7 +4,9 @@ A touch *grabs* material (zero-length links, it pulls as well as pushes); a prob
 *pushes*.  Its contact is found on the fine surface the user sees (the reduced mesh,
 skinned by the particles) and reaches the particles through the skinning weights, so the
 contact patch is the probe's, not a particle's: see :mod:`dual_model_sim.contact_kernels`
-for the projection and its force.
+for the projection and its force.  Where the mesh's triangles are coarse for the probe, they
+are sampled finer (:mod:`dual_model_sim.contact_surface`), so a small probe presses a patch
+of its own size rather than the one or two vertices it reaches.
 
 What :class:`ProbeSet` does around each step, for every probe:
 
@@ -34,6 +36,7 @@ import numpy as np
 from msgs_py.model_file import DualModel
 
 from .contact_kernels import Contacts, Probes, closest_on_triangle as _closest_on_triangle
+from .contact_surface import SPACING, ContactSurface
 from .skinning import top_k_weights, vertex_normals
 from .virtual import ProbeState
 
@@ -52,7 +55,7 @@ REACH_SLACK = 1.5
 CANDIDATE_SLACK = 0.5
 #: κ of the sub-particle compliance: the particles near a contact indent like a flat punch of
 #: radius κ L (L = their size); fitted once on the block (docs/simulation.md, "Probes").
-LOCAL_SPREAD = 0.68
+LOCAL_SPREAD = 1.2
 #: Share of the gap to the sub-particle depth's new value closed per step (it settles in ~10).
 LOCAL_RELAXATION = 0.25
 
@@ -117,6 +120,7 @@ class ProbeSet:
         self._rest = rest
         self._mesh: tuple | None = None  # built on the first probe
         self._cache: tuple | None = None  # the candidates (:meth:`_build`)
+        self._fine: ContactSurface | None = None  # built with the mesh
         self._volume = np.zeros(rest.shape[0])
         self._moduli = np.zeros(rest.shape[0])
         self._poisson = 0.0
@@ -162,13 +166,20 @@ class ProbeSet:
             face_of = face_order // 3
             self._mesh = (bones, weights, offsets, normals.astype(np.float64), reach, ptr, vertex_of,
                           faces, face_ptr, face_of)
+            self._fine = ContactSurface(vertices, faces, bones, weights)
         return self._mesh
+
+    def _patch(self, state: ProbeState, triangles: np.ndarray):
+        """The contact surface's points (sorted ids), their triangles (ids), bones (model
+        order), weights and rest offsets where ``state`` may touch ``triangles``."""
+        ids, faces = self._fine.patch(triangles, SPACING * state.radius)
+        points, bones, weights = self._fine.samples(ids, CONTACT_INFLUENCES)
+        return ids, faces, bones, weights, points[:, None, :] - self._rest[bones]
 
     def skinned(self, vertices: np.ndarray, positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
         """(n, 3) skinned positions of ``vertices`` (model order particles and their (P, 3, 3) rotations)."""
         bones, weights, offsets = self._surface()[:3]
-        b, w, d = bones[vertices], weights[vertices], offsets[vertices]
-        return np.einsum("vk,vki->vi", w, positions[b] + np.einsum("vkij,vkj->vki", rotations[b], d))
+        return _skin(bones[vertices], weights[vertices], offsets[vertices], positions, rotations)
 
     # ------------------------------------------------------------------ begin, move, end
 
@@ -210,15 +221,15 @@ class ProbeSet:
         now) to the nearest point of the skinned surface; negative where the surface is inside.
         ``inf`` when no triangle is near."""
         state = self._get(probe_id)
-        faces, face_ptr, face_of = self._surface()[7:]
+        face_ptr, face_of = self._surface()[8:]
         near = self._faces_of(self._near(state, positions, state.radius), face_ptr, face_of)
         if near.size == 0:
             return float("inf")
-        corners = np.unique(faces[near])
-        points = np.zeros((faces.max() + 1, 3))
-        points[corners] = self.skinned(corners, positions, rotations)
+        ids, faces, bones, weights, offsets = self._patch(state, near)
+        points = _skin(bones, weights, offsets, positions, rotations)
+        rows = np.searchsorted(ids, faces)
         best = np.inf
-        for a, b, c in faces[near]:
+        for a, b, c in rows:
             best = min(best, _triangle_distance(points[a], points[b], points[c], state.current,
                                                 state.current_axis, state.length))
         return float(best - state.radius)
@@ -283,7 +294,7 @@ class ProbeSet:
                     state.current_radius = min(state.radius, state.current_radius + step)
         if not self._cache_holds(states, positions):
             self._build(states, positions, [margin + step for step in steps])
-        contacts, rows, faces = self._cache[-3:]
+        contacts, rows, skin = self._cache[-3:]
         q = len(states)
         local = np.array([s.local_depth for s in states])
         radius1 = np.array([s.current_radius for s in states])
@@ -294,7 +305,7 @@ class ProbeSet:
                         radius1=np.maximum(radius1 - local, 0.25 * radius1),
                         friction=np.array([s.friction for s in states]), tip=np.zeros((q, 3)),
                         end=np.zeros((q, 3)), radius=np.zeros(q), force=np.zeros((q, 3)))
-        self._last = (states, rows, faces)
+        self._last = (states, rows, skin)
         return contacts, probes
 
     def _cache_holds(self, states, positions: np.ndarray) -> bool:
@@ -318,33 +329,33 @@ class ProbeSet:
         spare (kept while they hold, :meth:`_cache_holds`).  The kernel visits them in increasing
         order per probe, and a candidate out of reach changes nothing, so a larger set gives the
         same bits as a smaller one (a restored simulation, which builds anew, matches)."""
-        bones, weights, offsets = self._surface()[:3]
-        faces, face_ptr, face_of = self._surface()[7:]
+        face_ptr, face_of = self._surface()[8:]
         slack = [CANDIDATE_SLACK * s.radius for s in states]
-        rows, face_rows, start = [], [], 0
+        rows, face_rows, parts, start = [], [], [], 0
         for p, (state, margin, room) in enumerate(zip(states, margins, slack)):
             near = self._near(state, positions, margin + room)
-            chosen = self._faces_of(near, face_ptr, face_of)
-            corners = np.unique(np.concatenate([near, faces[chosen].ravel()]))
-            rows.append((p, corners))
-            face_rows.append((p, np.searchsorted(corners, faces[chosen]) + start))
-            start += len(corners)
-        vertices = np.concatenate([r[1] for r in rows])
+            ids, faces, bones, weights, offsets = self._patch(state, self._faces_of(near, face_ptr, face_of))
+            rows.append((p, ids))
+            face_rows.append((p, np.searchsorted(ids, faces) + start))
+            parts.append((bones, weights, offsets))
+            start += len(ids)
+        bones, weights, offsets = (np.concatenate([part[i] for part in parts]) for i in range(3))
         owner = np.concatenate([np.full(len(r[1]), r[0], dtype=np.uint32) for r in rows])
         stick, sticking = self._sticks(states, rows)
         k = bones.shape[1]
-        contacts = Contacts(particle=self._rank[bones[vertices]].astype(np.uint32),
-                            weight=np.ascontiguousarray(weights[vertices]),
-                            offset=np.ascontiguousarray(offsets[vertices]), probe=owner,
-                            stick=stick, sticking=sticking, touching=np.zeros(len(vertices), dtype=np.uint8),
+        contacts = Contacts(particle=self._rank[bones].astype(np.uint32),
+                            weight=np.ascontiguousarray(weights),
+                            offset=np.ascontiguousarray(offsets), probe=owner,
+                            stick=stick, sticking=sticking, touching=np.zeros(len(owner), dtype=np.uint8), gap=np.zeros(len(owner)),
                             face=np.ascontiguousarray(np.concatenate([f[1] for f in face_rows]).reshape(-1, 3)
                                                       .astype(np.uint32)),
                             face_probe=np.concatenate([np.full(len(f[1]), f[0], dtype=np.uint32)
                                                        for f in face_rows]),
                             bones=np.zeros(3 * k, dtype=np.int64), shares=np.zeros(3 * k),
-                            rotated=np.zeros((len(vertices), k, 3)))
+                            rotated=np.zeros((len(owner), k, 3)))
         poses = [(s.current.copy(), s.current_axis.copy(), s.current_radius) for s in states]
-        self._cache = ([s.probe_id for s in states], positions.copy(), poses, slack, contacts, rows, faces)
+        self._cache = ([s.probe_id for s in states], positions.copy(), poses, slack, contacts, rows,
+                       (bones, weights))
 
     @staticmethod
     def _faces_of(near: np.ndarray, face_ptr: np.ndarray, face_of: np.ndarray) -> np.ndarray:
@@ -384,16 +395,19 @@ class ProbeSet:
 
     def finish(self, contacts: Contacts, probes: Probes) -> None:
         """Read the step's forces and the vertices that stick back into the probes."""
-        states, rows, faces = self._last
-        bones, weights = self._surface()[:2]
+        states, rows, (bones, weights) = self._last
         start = 0
         for p, near in rows:
             state = states[p]
             self.forces[state.probe_id] = probes.force[p].copy()
             stop = start + len(near)
-            touched = near[contacts.touching[start:stop] == 1]
+            # the points in contact, and those within a sample spacing of it fading out: a point
+            # that comes and goes at the patch's rim moves the target only a little (with 0/1
+            # weights the depth and the rim point could take turns, a period-2 cycle)
+            share = np.clip(1.0 + contacts.gap[start:stop] / (SPACING * state.radius), 0.0, 1.0)
+            share[contacts.touching[start:stop] == 1] = 1.0
             target = self._local_depth(state, float(np.linalg.norm(probes.force[p])),
-                                       bones[touched], weights[touched])
+                                       bones[start:stop], weights[start:stop] * share[:, None])
             state.local_depth += LOCAL_RELAXATION * (target - state.local_depth)
             if state.friction > 0.0:
                 held = np.nonzero(contacts.sticking[start:stop])[0]
@@ -452,6 +466,12 @@ def _triangle_distance(a, b, c, tip, axis, length) -> float:
         s = tip + t * axis
     u, v, w = _closest_on_triangle(*s, *a, *b, *c)
     return float(np.linalg.norm(u * a + v * b + w * c - s))
+
+
+def _skin(bones, weights, offsets, positions, rotations) -> np.ndarray:
+    """(n, 3) linear blend skinning of points with (n, K) bones (model order), weights and
+    (n, K, 3) rest offsets, by the particles' (P, 3) positions and (P, 3, 3) rotations."""
+    return np.einsum("vk,vki->vi", weights, positions[bones] + np.einsum("vkij,vkj->vki", rotations[bones], offsets))
 
 
 def _segment_distance(points: np.ndarray, tip: np.ndarray, axis: np.ndarray, length: float) -> np.ndarray:

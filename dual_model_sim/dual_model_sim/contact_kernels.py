@@ -39,6 +39,7 @@ class Contacts(NamedTuple):
     stick: np.ndarray     # (V, 3) friction: its point on the probe, relative to the tip (in/out)
     sticking: np.ndarray  # (V,) uint8 friction: 1 while it holds ``stick`` (in/out)
     touching: np.ndarray  # (V,) uint8 out: 1 if it touched in the last iteration
+    gap: np.ndarray       # (V,) float64 out: how far inside the probe it was in the last iteration, m (< 0: outside)
     face: np.ndarray      # (C, 3) uint32 triangles (rows of the vertex arrays, one probe's), CCW from outside
     face_probe: np.ndarray  # (C,) uint32 the probe of each triangle
     bones: np.ndarray     # (3K,) int64 scratch: a contact point's bones
@@ -216,6 +217,7 @@ def _project_contacts(x: np.ndarray, q: np.ndarray, mass: np.ndarray, centre: np
         sx, sy, sz = _closest_on_segment(vx, vy, vz, probes.tip[p], probes.end[p])
         nx, ny, nz = vx - sx, vy - sy, vz - sz
         distance = np.sqrt(nx * nx + ny * ny + nz * nz)
+        contacts.gap[c] = radius - distance
         if distance >= radius or distance <= 1e-9 * radius:
             contacts.sticking[c] = 0
             continue
