@@ -134,6 +134,8 @@ class ContactSurface:
     def samples(self, ids: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The rest points (n, 3), bones (n, k) (model order) and weights (n, k) of ``ids``."""
         ids = np.asarray(ids, dtype=np.int64)
+        if ids.size == 0:
+            return np.zeros((0, 3)), np.zeros((0, k), dtype=np.int64), np.zeros((0, k))
         v = self.vertices.shape[0]
         corners = np.zeros((len(ids), 3), dtype=np.int64)
         bary = np.zeros((len(ids), 3))
