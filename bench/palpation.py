@@ -5,8 +5,8 @@ Prints two tables and writes JSON to bench/results/palpation.json:
 1. case x radius x depth x nu x particle count: the simulated probe force (N), FE contact's
    (tests/contact_cases.py, frictionless rigid sphere by an active set), their ratio, and each
    case's spread over the particle counts whose mean spacing is at most the radius;
-2. the 2 100-particle frame (step) with 0, 1 and 4 probes pressing, measured in the same run,
-   alternating, best of rounds.
+2. the 2 100-particle frame (step, process CPU time) with 0, 1 and 4 probes pressing, measured
+   in the same run, alternating, best of rounds.
 
     .venv/bin/python bench/palpation.py                 # block, R 3/5/8 mm, 1 and 2 mm, nu 0.45/0.49
     .venv/bin/python bench/palpation.py --quick         # block, R 5 mm, 1 mm, nu 0.45
@@ -73,8 +73,9 @@ def spacing(case, particles: int) -> float:
     return float((case.mask.sum() * np.prod(case.spacing) / particles) ** (1 / 3))
 
 
-def frame_times(rounds: int = 5, frames: int = 40) -> dict:
-    """2 100-particle block: step time with 0, 1, 4 probes pressing (alternating rounds)."""
+def frame_times(rounds: int = 9, frames: int = 60) -> dict:
+    """2 100-particle block: step CPU time with 0, 1, 4 probes (R 3 mm) pressing 1 mm (alternating
+    rounds, the best of each)."""
     case = contact_cases.block()
     sims = {}
     for n_probes in (0, 1, 4):
@@ -90,10 +91,10 @@ def frame_times(rounds: int = 5, frames: int = 40) -> dict:
     best = {k: [] for k in sims}
     for _ in range(rounds):
         for k, sim in sims.items():
-            t = time.perf_counter()
+            t = time.process_time()  # CPU time: another process's load inflates wall times unevenly
             for _ in range(frames):
                 sim.step()
-            best[k].append((time.perf_counter() - t) / frames * 1e3)
+            best[k].append((time.process_time() - t) / frames * 1e3)
     return {k: float(np.min(v)) for k, v in best.items()}
 
 
@@ -145,7 +146,7 @@ def main() -> int:
         result["lump"] = lump_table()
     if not args.no_frames:
         times = result["frame_ms"] = frame_times()
-        print("\n2 100-particle block, step ms (best of 5 rounds x 40, alternating):")
+        print("\n2 100-particle block, step CPU ms (best of 9 rounds x 60, alternating):")
         for k, ms in times.items():
             print(f"  {k} probes: {ms:6.3f} ms  ({ms / times[0]:.2f}x no probe)")
     out = ROOT / "bench" / "results"

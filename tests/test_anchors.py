@@ -143,6 +143,22 @@ def test_the_anchors_hold_their_particles_and_take_the_pull():
     assert centroid(floating) > 0.8 * pulled["floating"]
 
 
+@pytest.mark.parametrize("touch_radius", [0.0, 4 * MM])
+def test_a_grab_at_the_cut_end_takes_the_free_tissue_beside_the_anchor(touch_radius):
+    # an anchor is a hard pin: a grab of its particles would pull against it and read kN
+    model = _model("vessel to the border")
+    sim = Simulation(model, SolverParams(anchor="auto", touch_particles=4, touch_radius=touch_radius))
+    anchored = sim.anchors["anchor0"].particles
+    top = model.vertices[np.argmax(model.vertices[:, 2])]  # on the vessel's cut face
+    nearest = np.argsort(np.linalg.norm(model.particles - top, axis=1))[:4]
+    assert np.isin(nearest, anchored).any()  # without the guard the grab takes anchored particles
+    grabbed = _pull(sim, top, np.array([1.0, 0.0, 0.0]), distance=2 * MM, steps=60)
+    assert grabbed.size and not np.isin(grabbed, anchored).any()
+    assert np.linalg.norm(sim.forces()["finger"]) < 2.0  # N: stiff beside the anchor, not kN
+    # the particles held stay where they are
+    assert np.abs(sim.positions[anchored] - model.particles[anchored]).max() < 0.05 * MM
+
+
 def test_the_pericardium_lets_the_surface_slide_and_holds_it_along_its_normal():
     model = _model("ball")
     centre = model.particles.mean(axis=0)

@@ -35,7 +35,7 @@ import numpy as np
 
 from msgs_py.model_file import DualModel
 
-from .contact_kernels import Contacts, Probes, closest_on_triangle as _closest_on_triangle
+from .contact_kernels import Contacts, Probes, closest_on_triangle as _closest_on_triangle, patch_means
 from .contact_surface import SPACING, ContactSurface
 from .skinning import top_k_weights, vertex_normals
 from .virtual import ProbeState
@@ -52,10 +52,13 @@ CONTACT_INFLUENCES = 8
 REACH_SLACK = 1.5
 #: Candidate triangles are gathered this many radii farther out and reused until the probe and
 #: the surface have moved that much (a Verlet list: the gathering cost 0.8 ms a step).
-CANDIDATE_SLACK = 0.5
+CANDIDATE_SLACK = 0.25
 #: κ of the sub-particle compliance: the particles near a contact indent like a flat punch of
 #: radius κ L (L = their size); fitted once on the block (docs/simulation.md, "Probes").
 LOCAL_SPREAD = 1.2
+#: How far (in radii) a vertex may move after the contact's visit within one iteration, beyond
+#: which a triangle can be ruled out of the guard from where its corner was seen (contact_kernels).
+REJECT_SLACK = 0.1
 #: Share of the gap to the sub-particle depth's new value closed per step (it settles in ~10).
 LOCAL_RELAXATION = 0.25
 
@@ -169,12 +172,34 @@ class ProbeSet:
             self._fine = ContactSurface(vertices, faces, bones, weights)
         return self._mesh
 
-    def _patch(self, state: ProbeState, triangles: np.ndarray):
+    def _patch(self, state: ProbeState, triangles: np.ndarray, positions: np.ndarray,
+               rotations: np.ndarray, margin: float, previous: tuple | None = None):
         """The contact surface's points (sorted ids), their triangles (ids), bones (model
-        order), weights and rest offsets where ``state`` may touch ``triangles``."""
-        ids, faces = self._fine.patch(triangles, SPACING * state.radius)
+        order), weights and rest offsets where ``state`` may touch ``triangles``: the parts of
+        them within ``margin`` of the probe's surface now, at its current pose or on its way
+        there from ``previous`` (tip, axis)."""
+        spacing = SPACING * state.radius
+        ids, faces = self._fine.patch(triangles, spacing)
         points, bones, weights = self._fine.samples(ids, CONTACT_INFLUENCES)
-        return ids, faces, bones, weights, points[:, None, :] - self._rest[bones]
+        offsets = points[:, None, :] - self._rest[bones]
+        if ids.size:
+            # the split triangles' edges are at most ``spacing``: a part none of whose corners
+            # is within margin + spacing of the probe has no point within margin
+            skinned = _skin(bones, weights, offsets, positions, rotations)
+            reach = state.radius + margin + spacing
+            distance = _segment_distance(skinned, state.current, state.current_axis, state.length)
+            if previous is not None:
+                tip, axis = previous
+                sweep = state.current - tip
+                travel = float(np.linalg.norm(sweep))
+                distance = np.minimum(distance, _segment_distance(skinned, tip, axis, state.length))
+                if travel > 0.0:
+                    distance = np.minimum(distance, _segment_distance(skinned, tip, sweep / travel, travel))
+            near = distance <= reach
+            faces = faces[near[np.searchsorted(ids, faces)].any(axis=1)]
+            kept = np.searchsorted(ids, np.unique(faces))
+            ids, bones, weights, offsets, points = ids[kept], bones[kept], weights[kept], offsets[kept], points[kept]
+        return ids, faces, bones, weights, offsets, points
 
     def skinned(self, vertices: np.ndarray, positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
         """(n, 3) skinned positions of ``vertices`` (model order particles and their (P, 3, 3) rotations)."""
@@ -225,7 +250,7 @@ class ProbeSet:
         near = self._faces_of(self._near(state, positions, state.radius), face_ptr, face_of)
         if near.size == 0:
             return float("inf")
-        ids, faces, bones, weights, offsets = self._patch(state, near)
+        ids, faces, bones, weights, offsets, _ = self._patch(state, near, positions, rotations, state.radius)
         points = _skin(bones, weights, offsets, positions, rotations)
         rows = np.searchsorted(ids, faces)
         best = np.inf
@@ -293,7 +318,7 @@ class ProbeSet:
                 if not self._inside(state, near, positions, rotations()):
                     state.current_radius = min(state.radius, state.current_radius + step)
         if not self._cache_holds(states, positions):
-            self._build(states, positions, [margin + step for step in steps])
+            self._build(states, positions, rotations(), margin, steps, list(zip(tip0, axis0)))
         contacts, rows, skin = self._cache[-3:]
         q = len(states)
         local = np.array([s.local_depth for s in states])
@@ -324,17 +349,22 @@ class ProbeSet:
                 return False
         return True
 
-    def _build(self, states, positions: np.ndarray, margins) -> None:
+    def _build(self, states, positions: np.ndarray, rotations: np.ndarray, margin: float, steps,
+               previous) -> None:
         """Candidate vertices and triangles of every probe, with :data:`CANDIDATE_SLACK` radii to
         spare (kept while they hold, :meth:`_cache_holds`).  The kernel visits them in increasing
         order per probe, and a candidate out of reach changes nothing, so a larger set gives the
         same bits as a smaller one (a restored simulation, which builds anew, matches)."""
         face_ptr, face_of = self._surface()[8:]
         slack = [CANDIDATE_SLACK * s.radius for s in states]
-        rows, face_rows, parts, start = [], [], [], 0
-        for p, (state, margin, room) in enumerate(zip(states, margins, slack)):
-            near = self._near(state, positions, margin + room)
-            ids, faces, bones, weights, offsets = self._patch(state, self._faces_of(near, face_ptr, face_of))
+        rows, face_rows, parts, sizes, start = [], [], [], [], 0
+        for p, (state, step, room, before) in enumerate(zip(states, steps, slack, previous)):
+            near = self._near(state, positions, margin + step + room)
+            ids, faces, bones, weights, offsets, points = self._patch(
+                state, self._faces_of(near, face_ptr, face_of), positions, rotations, margin + room, before)
+            corners = points[np.searchsorted(ids, faces)]  # (C, 3, 3) rest
+            sizes.append(float(np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max())
+                         if len(faces) else 0.0)  # the longest edge, at rest
             rows.append((p, ids))
             face_rows.append((p, np.searchsorted(ids, faces) + start))
             parts.append((bones, weights, offsets))
@@ -352,7 +382,9 @@ class ProbeSet:
                             face_probe=np.concatenate([np.full(len(f[1]), f[0], dtype=np.uint32)
                                                        for f in face_rows]),
                             bones=np.zeros(3 * k, dtype=np.int64), shares=np.zeros(3 * k),
-                            rotated=np.zeros((len(owner), k, 3)))
+                            rotated=np.zeros((len(owner), k, 3)), seen=np.zeros((len(owner), 3)),
+                            reach=np.array([(0.5 + REJECT_SLACK) * s.radius + 1.5 * size
+                                            for s, size in zip(states, sizes)]))
         poses = [(s.current.copy(), s.current_axis.copy(), s.current_radius) for s in states]
         self._cache = ([s.probe_id for s in states], positions.copy(), poses, slack, contacts, rows,
                        (bones, weights))
@@ -394,20 +426,17 @@ class ProbeSet:
                 np.concatenate(flags) if flags else np.zeros(0, dtype=np.uint8))
 
     def finish(self, contacts: Contacts, probes: Probes) -> None:
-        """Read the step's forces and the vertices that stick back into the probes."""
-        states, rows, (bones, weights) = self._last
+        """Read the step's forces, the patches' material and the vertices that stick back into the probes."""
+        states, rows, (bones, _) = self._last
+        fade = np.array([SPACING * s.radius for s in states])
+        patch = patch_means(contacts.gap, contacts.touching, contacts.probe, contacts.weight, bones,
+                            self._volume, self._moduli, fade)
         start = 0
         for p, near in rows:
             state = states[p]
             self.forces[state.probe_id] = probes.force[p].copy()
             stop = start + len(near)
-            # the points in contact, and those within a sample spacing of it fading out: a point
-            # that comes and goes at the patch's rim moves the target only a little (with 0/1
-            # weights the depth and the rim point could take turns, a period-2 cycle)
-            share = np.clip(1.0 + contacts.gap[start:stop] / (SPACING * state.radius), 0.0, 1.0)
-            share[contacts.touching[start:stop] == 1] = 1.0
-            target = self._local_depth(state, float(np.linalg.norm(probes.force[p])),
-                                       bones[start:stop], weights[start:stop] * share[:, None])
+            target = self._local_depth(state, float(np.linalg.norm(probes.force[p])), *patch[p])
             state.local_depth += LOCAL_RELAXATION * (target - state.local_depth)
             if state.friction > 0.0:
                 held = np.nonzero(contacts.sticking[start:stop])[0]
@@ -415,7 +444,7 @@ class ProbeSet:
                 state.stick_point = contacts.stick[start:stop][held].copy()
             start = stop
 
-    def _local_depth(self, state: ProbeState, force: float, bones: np.ndarray, weights: np.ndarray) -> float:
+    def _local_depth(self, state: ProbeState, force: float, total: float, volume: float, modulus: float) -> float:
         """The indentation under the probe that the particles cannot show, m (0 without contact).
 
         Particles of size L resolve no deformation finer than themselves: pressed through
@@ -424,19 +453,15 @@ class ProbeSet:
         carrying F on a half-space sinks (Hertz) a²/R = F / ((4/3) E* a) with
         a = (3 F R / (4 E*))^(1/3).  The difference, where positive, is what the surface
         gives beyond the particles, so the probe acts on the skinned surface that much
-        less deep: F / (2 E*) · (3 / (2 a) − 1 / b), E* = E / (1 − ν²) of the touched
-        particles (weighted by the skinning weights), L the cube root of their volume.
-        Fine particles (b ≥ 2a/3) need none.
+        less deep: F / (2 E*) · (3 / (2 a) − 1 / b), E* = E / (1 − ν²) of the particles
+        under the patch, L the cube root of their volume (``total``, ``volume``, ``modulus``:
+        the sums of the patch's weights, and of them times the particles' volume and modulus,
+        :func:`~dual_model_sim.contact_kernels.patch_means`).  Fine particles (b ≥ 2a/3) need none.
         """
-        if force <= 0.0 or bones.size == 0:
+        if force <= 0.0 or total <= 0.0:
             return 0.0
-        share = weights.ravel()
-        particles = bones.ravel()
-        total = float(share.sum())
-        if total <= 0.0:
-            return 0.0
-        size = (float(share @ self._volume[particles]) / total) ** (1.0 / 3.0)
-        modulus = float(share @ self._moduli[particles]) / total
+        size = (volume / total) ** (1.0 / 3.0)
+        modulus = modulus / total
         if not (size > 0.0 and modulus > 0.0):
             return 0.0
         plane = modulus / (1.0 - self._poisson ** 2)

@@ -45,6 +45,8 @@ class Contacts(NamedTuple):
     bones: np.ndarray     # (3K,) int64 scratch: a contact point's bones
     shares: np.ndarray    # (3K,) float64 scratch: their weights
     rotated: np.ndarray   # (V, K, 3) scratch: each offset turned by its bone (fixed while projecting)
+    seen: np.ndarray      # (V, 3) scratch: where each vertex was when visited (after its own push)
+    reach: np.ndarray     # (Q,) how far from a probe's axis a corner of a triangle it can slip behind may lie, m
 
 
 class Probes(NamedTuple):
@@ -218,6 +220,7 @@ def _project_contacts(x: np.ndarray, q: np.ndarray, mass: np.ndarray, centre: np
         nx, ny, nz = vx - sx, vy - sy, vz - sz
         distance = np.sqrt(nx * nx + ny * ny + nz * nz)
         contacts.gap[c] = radius - distance
+        contacts.seen[c, 0], contacts.seen[c, 1], contacts.seen[c, 2] = vx, vy, vz
         if distance >= radius or distance <= 1e-9 * radius:
             contacts.sticking[c] = 0
             continue
@@ -245,6 +248,7 @@ def _project_contacts(x: np.ndarray, q: np.ndarray, mass: np.ndarray, centre: np
             contacts.stick[c, 0], contacts.stick[c, 1], contacts.stick[c, 2] = lx, ly, lz
             contacts.sticking[c] = 1
         contacts.touching[c] = 1
+        contacts.seen[c, 0], contacts.seen[c, 1], contacts.seen[c, 2] = vx + cx, vy + cy, vz + cz
         n_bones = 0
         for k in range(k_max):
             if contacts.weight[c, k] != 0.0:
@@ -257,6 +261,14 @@ def _project_contacts(x: np.ndarray, q: np.ndarray, mass: np.ndarray, centre: np
         p = contacts.face_probe[c]
         radius = probes.radius[p]
         a, b, e = contacts.face[c, 0], contacts.face[c, 1], contacts.face[c, 2]
+        # a triangle the axis can be behind has its corners within half a radius plus its size
+        # of the axis; where the vertices were when visited tells which cannot (they move less
+        # than ``reach``'s allowance after it), so most are skipped without skinning them again
+        sx, sy, sz = _closest_on_segment(contacts.seen[a, 0], contacts.seen[a, 1], contacts.seen[a, 2],
+                                         probes.tip[p], probes.end[p])
+        dx, dy, dz = contacts.seen[a, 0] - sx, contacts.seen[a, 1] - sy, contacts.seen[a, 2] - sz
+        if dx * dx + dy * dy + dz * dz > contacts.reach[p] * contacts.reach[p]:
+            continue
         ax, ay, az = _skin_vertex(x, contacts, a)
         bx, by, bz = _skin_vertex(x, contacts, b)
         ex, ey, ez = _skin_vertex(x, contacts, e)
@@ -298,3 +310,32 @@ def _project_contacts(x: np.ndarray, q: np.ndarray, mass: np.ndarray, centre: np
                     shares[found] += weight
         _push(x, mass, centre, weight_sum, touch_weight, inertia_weight, tether_weight, bones, shares,
               n_bones, height * fx, height * fy, height * fz, probes.force[p], terms_out)
+
+
+@njit(cache=True)
+def patch_means(gap: np.ndarray, touching: np.ndarray, probe: np.ndarray, weight: np.ndarray,
+                bones: np.ndarray, volume: np.ndarray, moduli: np.ndarray, fade: np.ndarray) -> np.ndarray:
+    """(Q, 3) per probe: the sum of its patch's skinning weights, and of them times their
+    particles' ``volume`` and ``moduli`` (``bones`` in the order of those, model order).
+
+    The patch: the candidates in contact (weight 1), and those within ``fade[p]`` outside the
+    probe with a weight fading to 0 (a point at the rim then moves the sums a little, where
+    with 0/1 weights the sub-particle depth and the rim point could take turns, a period-2
+    cycle that never settles).  Only candidates of positive weight are summed, in order, so
+    any candidate set that holds them gives the same sums, bitwise.
+    """
+    out = np.zeros((fade.shape[0], 3))
+    for c in range(gap.shape[0]):
+        p = probe[c]
+        share = 1.0 if touching[c] == 1 else min(1.0, max(0.0, 1.0 + gap[c] / fade[p]))
+        if share == 0.0:
+            continue
+        for k in range(weight.shape[1]):
+            w = weight[c, k] * share
+            if w == 0.0:
+                continue
+            j = bones[c, k]
+            out[p, 0] += w
+            out[p, 1] += w * volume[j]
+            out[p, 2] += w * moduli[j]
+    return out

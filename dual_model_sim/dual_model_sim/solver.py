@@ -309,6 +309,15 @@ class Simulation:
         for n, anchor in enumerate(self._found_anchors):
             self._rest_pin(f"{ANCHOR_PREFIX}{n}", anchor.particles)
 
+    def _anchored(self) -> np.ndarray | None:
+        """(P,) bool, model order: the particles an anchor holds (not the pericardium's), or None."""
+        anchors = [t.particles for key, t in self._touches.items() if is_anchor_id(key)]
+        if not anchors:
+            return None
+        held = np.zeros(self.n_particles, dtype=bool)
+        held[np.concatenate(anchors)] = True
+        return held
+
     def _rest_pin(self, touch_id: str, particles: np.ndarray, shares: np.ndarray | None = None) -> None:
         """A pin holding each of ``particles``' centres at its rest position (links of ``shares``)."""
         rest = self._rest_model[particles]
@@ -522,8 +531,10 @@ class Simulation:
         ``point``: every particle with voxel centres (current configuration) inside that
         ball, at the centre of those voxels, with a link stiffness in proportion to the
         share of its voxels inside; if no voxel is inside (a point off the model), as with
-        radius 0.  Beginning a pinned touch that has ended grabs that pin again (its links and
-        target are kept; ``point`` is ignored).
+        radius 0.  Particles an anchor holds are never grabbed (a grab pulling against a hard
+        pin reads kN): the grab keeps the others, or, when all it would take are held, takes
+        the nearest free ones.  Beginning a pinned touch that has ended grabs that pin again
+        (its links and target are kept; ``point`` is ignored).
         """
         touch_id = _check_user_id(touch_id)
         p = _finite_array(point, (3,), "touch point")
@@ -543,6 +554,21 @@ class Simulation:
             offsets = np.einsum("kji,kj->ki", rot, p - x[order])  # R_jᵀ (p - x_j)
             grab = order, offsets, np.zeros((k, 3)), np.ones(k)
         particles, offsets, goals, shares = grab
+        held = self._anchored()
+        if held is not None and held[particles].any():
+            # an anchor is a hard pin: a grab of its particles would pull against it and read kN
+            free = ~held[particles]
+            if free.any():
+                particles, offsets, goals, shares = particles[free], offsets[free], goals[free], shares[free]
+            else:
+                d2[held] = np.inf
+                if not np.isfinite(d2).any():
+                    raise ValueError(f"touch {touch_id!r}: every particle is held by an anchor")
+                k = min(self._params.touch_particles, int(np.count_nonzero(~held)))
+                particles = np.lexsort((np.arange(d2.shape[0]), d2))[:k].astype(np.int32)
+                rot = _matrices(self._q[self._rank[particles]])
+                offsets = np.einsum("kji,kj->ki", rot, p - x[particles])
+                goals, shares = np.zeros((k, 3)), np.ones(k)
         anchor_rest = np.mean(self._rest_model[particles] + offsets - goals, axis=0)
         state = TouchState(touch_id=touch_id, particles=particles, offsets=offsets,
                            anchor_rest=anchor_rest, target=p.copy(), goals=goals, shares=shares)
