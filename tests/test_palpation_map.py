@@ -263,11 +263,14 @@ def test_the_maps_peak_lies_over_the_inclusion(lump_map):
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 def test_the_maps_contrast_is_fe_contacts_within_20_percent(rows):
-    # FE feels the lump on this raster (its points 2-3 mm off the inclusion: 1.12 measured)...
+    # FE feels the lump on this raster (its points 2-3 mm off the inclusion: 1.12-1.29 measured,
+    # at whichever points the map's peak and median fall on)...
     assert rows["fe_contrast"] > 1.08, f"the FE lump is too faint to test ({rows['fe_contrast']:.3f})"
     assert abs(rows["sim_contrast"] / rows["fe_contrast"] - 1.0) <= 0.20, rows
-    # ...and the map feels most of it, not just a band that a uniform map's 1.0 could fall into
-    assert rows["sim_contrast"] - 1.0 >= 0.5 * (rows["fe_contrast"] - 1.0), rows
+    # ...and what the inclusion's material adds to the map's contrast (the same points pressed
+    # without it) is most of FE's lump, not a band that a uniform map's 1.0 could fall into
+    added = rows["sim_contrast"] - rows["sim_contrast_fe_points_without_material"]
+    assert added >= 0.5 * (rows["fe_contrast"] - 1.0), rows
 
 
 @pytest.mark.slow
