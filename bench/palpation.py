@@ -5,8 +5,9 @@ Prints two tables and writes JSON to bench/results/palpation.json:
 1. case x radius x depth x nu x particle count: the simulated probe force (N), FE contact's
    (tests/contact_cases.py, frictionless rigid sphere by an active set), their ratio, and each
    case's spread over the particle counts whose mean spacing is at most the radius;
-2. the 2 100-particle frame (step, process CPU time) with 0, 1 and 4 probes pressing, measured
-   in the same run, alternating, best of rounds.
+2. the 2 100-particle frame (step, process CPU time) with 0, 1 and 4 probes pressing, and with
+   today's press (the grab, ``touch_radius`` 2.5 mm, 1 mm down: a deformed block costs more to
+   step than one at rest), measured in the same run, alternating, best of rounds.
 
     .venv/bin/python bench/palpation.py                 # block, R 3/5/8 mm, 1 and 2 mm, nu 0.45/0.49
     .venv/bin/python bench/palpation.py --quick         # block, R 5 mm, 1 mm, nu 0.45
@@ -78,6 +79,15 @@ def frame_times(rounds: int = 9, frames: int = 60) -> dict:
     rounds, the best of each)."""
     case = contact_cases.block()
     sims = {}
+    # today's press, the peer: the grab (touch_radius 2.5 mm) at the top face's centre, 1 mm down
+    grab = _held(case, 2100, 0.45)
+    grab.set_params(grab.params.replace(touch_radius=2.5 * MM))
+    top = case.sphere_start(3 * MM) - 3 * MM * case.press_direction
+    grab.touch_begin("grab", top)
+    grab.touch_move("grab", top + 1 * MM * case.press_direction)
+    for _ in range(40):
+        grab.step()
+    sims["grab"] = grab
     for n_probes in (0, 1, 4):
         sim = _held(case, 2100, 0.45)
         for k in range(n_probes):
@@ -148,7 +158,8 @@ def main() -> int:
         times = result["frame_ms"] = frame_times()
         print("\n2 100-particle block, step CPU ms (best of 9 rounds x 60, alternating):")
         for k, ms in times.items():
-            print(f"  {k} probes: {ms:6.3f} ms  ({ms / times[0]:.2f}x no probe)")
+            name = "the grab's press" if k == "grab" else f"{k} probes"
+            print(f"  {name:16s} {ms:6.3f} ms  ({ms / times[0]:.2f}x no probe, {ms / times['grab']:.2f}x the grab)")
     out = ROOT / "bench" / "results"
     out.mkdir(parents=True, exist_ok=True)
     (out / "palpation.json").write_text(json.dumps(result, indent=1))

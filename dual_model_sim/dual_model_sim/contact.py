@@ -35,7 +35,7 @@ import numpy as np
 
 from msgs_py.model_file import DualModel
 
-from .contact_kernels import Contacts, Probes, closest_on_triangle as _closest_on_triangle, patch_means
+from .contact_kernels import Contacts, Probes, closest_on_triangle as _closest_on_triangle, max_distance, patch_means
 from .contact_surface import SPACING, ContactSurface
 from .skinning import top_k_weights, vertex_normals
 from .virtual import ProbeState
@@ -309,7 +309,7 @@ class ProbeSet:
         for state in states:
             step = MAX_STEP_FRACTION * state.radius * substeps
             move = state.centre - state.current
-            distance = float(np.linalg.norm(move))
+            distance = math.hypot(*move)
             state.current = state.centre.copy() if distance <= step else state.current + move * (step / distance)
             state.current_axis = state.axis.copy()  # a turn about the tip moves the shaft; bounded by its length
             steps.append(step)
@@ -341,9 +341,9 @@ class ProbeSet:
         ids, built_x, poses, slack = self._cache[:4]
         if ids != [s.probe_id for s in states]:
             return False
-        surface = float(np.sqrt(np.max(np.einsum("ij,ij->i", positions - built_x, positions - built_x))))
+        surface = max_distance(positions, built_x)
         for state, (tip, axis, radius), room in zip(states, poses, slack):
-            moved = (float(np.linalg.norm(state.current - tip)) + state.length * float(np.linalg.norm(state.current_axis - axis))
+            moved = (math.hypot(*(state.current - tip)) + state.length * math.hypot(*(state.current_axis - axis))
                      + max(0.0, state.current_radius - radius))
             if moved + surface > room:
                 return False
@@ -436,7 +436,7 @@ class ProbeSet:
             state = states[p]
             self.forces[state.probe_id] = probes.force[p].copy()
             stop = start + len(near)
-            target = self._local_depth(state, float(np.linalg.norm(probes.force[p])), *patch[p])
+            target = self._local_depth(state, math.hypot(*probes.force[p]), *patch[p])
             state.local_depth += LOCAL_RELAXATION * (target - state.local_depth)
             if state.friction > 0.0:
                 held = np.nonzero(contacts.sticking[start:stop])[0]

@@ -339,3 +339,13 @@ def patch_means(gap: np.ndarray, touching: np.ndarray, probe: np.ndarray, weight
             out[p, 1] += w * volume[j]
             out[p, 2] += w * moduli[j]
     return out
+
+
+@njit(cache=True)
+def max_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """The largest |a_i − b_i| of two (n, 3) arrays (how far the surface moved since a build)."""
+    best = 0.0
+    for i in range(a.shape[0]):
+        dx, dy, dz = a[i, 0] - b[i, 0], a[i, 1] - b[i, 1], a[i, 2] - b[i, 2]
+        best = max(best, dx * dx + dy * dy + dz * dz)
+    return np.sqrt(best)
