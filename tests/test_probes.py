@@ -90,7 +90,8 @@ def test_a_probe_pushes_into_the_surface_and_holds_it_there():
     depth = sim.probes["p"].local_depth
     assert 0.0 <= depth < 0.8 * MM
     assert surface_gap(sim, tip, 5 * MM - depth).min() > -0.02 * MM  # no vertex inside it
-    # between the vertices a flat triangle reaches in by its sagitta (the block's are ~4 mm)
+    # the sampled surface (a third of the radius apart) reaches in far less than the sagitta of
+    # the block's own ~4 mm triangles, the bound kept here
     distance = sim.probe_surface_distance("p")
     assert -depth - sagitta(sim, 5 * MM) < distance < -depth + 0.02 * MM
 
