@@ -97,34 +97,47 @@ class PoseStream:
         self.thread.join(2.0)
 
 
+#: The socket client's own process: it records when pose frames arrive and prints the times
+#: (``time.perf_counter``: CLOCK_MONOTONIC, one clock for every process here) once its stdin closes.
+_CLIENT_SCRIPT = """
+import asyncio, json, sys, threading, time
+from websockets.asyncio.client import connect
+arrivals, stop = [], threading.Event()
+threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
+async def run():
+    async with connect(sys.argv[1], max_size=None) as socket:
+        while not stop.is_set():
+            try:
+                frame = await asyncio.wait_for(socket.recv(), 0.2)
+            except asyncio.TimeoutError:
+                continue
+            if isinstance(frame, bytes) and frame[:4] == b"PLPP":
+                arrivals.append(time.perf_counter())
+asyncio.run(run())
+print(json.dumps(arrivals))
+"""
+
+
 class SocketClient:
-    """A WebSocket client on the page's socket that only records when pose frames arrive."""
+    """A WebSocket client on the page's socket that only records when pose frames arrive -- in a
+    process of its own, as a browser is: in the bridge's process it would share the interpreter
+    lock with whatever the bridge does, and its own delays would count as the stream's."""
 
     def __init__(self, url: str) -> None:
         self.url = url
         self.arrivals: list[float] = []
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=lambda: asyncio.run(self._run()), daemon=True)
-
-    async def _run(self) -> None:
-        from websockets.asyncio.client import connect
-
-        async with connect(self.url, max_size=None) as socket:
-            while not self.stop.is_set():
-                try:
-                    frame = await asyncio.wait_for(socket.recv(), 0.2)
-                except asyncio.TimeoutError:
-                    continue
-                if isinstance(frame, bytes) and frame[:4] == b"PLPP":
-                    self.arrivals.append(time.perf_counter())
+        self.process = None
 
     def __enter__(self) -> "SocketClient":
-        self.thread.start()
+        import subprocess
+
+        self.process = subprocess.Popen([sys.executable, "-c", _CLIENT_SCRIPT, self.url], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, text=True)
         return self
 
     def __exit__(self, *exc) -> None:
-        self.stop.set()
-        self.thread.join(3.0)
+        out, _ = self.process.communicate("", timeout=10)
+        self.arrivals = json.loads(out or "[]")
 
 
 def stream_stats(times: list[float]) -> dict:
@@ -232,35 +245,73 @@ def bench_first_model(browser, model, trials: int) -> dict:
             "first_draw_median_s": float(np.median(draws))}
 
 
-def bench_stream(browser, model, image: Path, seconds: float, rounds: int) -> dict:
-    """Three kinds of run: no image; the image served and loaded on the page (its slices hidden,
-    so that the page draws the same); and the image read, shrunk, served and fetched inside the
-    window (the one-off cost at a bridge's start, reported beside)."""
+#: The pose stream's kinds of run: no image; the image served and loaded on the page before the
+#: window (its slices hidden, so that the page draws the same); the bridge reading, shrinking and
+#: serving it and the page fetching it inside the window (the one-off cost at a bridge's start);
+#: and that cost's two halves apart: the read and shrink with nothing served, and the parts of a
+#: copy shrunk before the window, fetched by the page inside it; and the read and shrink as the
+#: bridge did them before (issue 21): on a thread of its own process, nothing served.
+STREAM_RUNS = ("without image", "with the image loaded", "while the image loads",
+               "read and shrink only (nothing served)", "parts only (shrunk before, fetched in the window)",
+               "read and shrink on a thread of the bridge's process (before; nothing served)",
+               "read and shrink only, in a child of the bridge's session at nice 0 (nothing served)")
+
+
+def bench_stream(browser, model, image: Path, seconds: float, rounds: int, kinds=STREAM_RUNS[:3]) -> dict:
+    """Poses at 60 Hz to a WebSocket client and to the page in each of ``kinds`` (:data:`STREAM_RUNS`),
+    rounds alternating."""
+    from dual_model_builder import image as images
+    from touch_bridge import image_feed
     from touch_bridge.image_feed import ImageFeed
 
-    labels = ("without image", "with the image loaded", "while the image loads")
-    runs: dict[str, dict[str, list]] = {label: {"client": [], "page": []} for label in labels}
+    nice, own = image_feed.READER_NICE, image_feed.SESSION_OF_ITS_OWN
+    copy = None
+    if STREAM_RUNS[4] in kinds:
+        shrunk = images.downsample(images.load_image(str(image)))
+        copy = (shrunk.to_bytes(), {**shrunk.meta(), "source": image.name})
+    runs: dict[str, dict[str, list]] = {label: {"client": [], "page": []} for label in kinds}
     for _ in range(rounds):
-        for label in labels:
-            with PageBridge(model, image=str(image) if label == labels[1] else None) as bridge:
+        for label in kinds:
+            with PageBridge(model, image=str(image) if label == STREAM_RUNS[1] else None) as bridge:
                 page = open_page(browser, bridge.url)
-                if label == labels[1]:
+                if label == STREAM_RUNS[1]:
                     wait_for(lambda: page.evaluate("() => window.__palpate.slices.state().loaded"), timeout=600,
                              what="the image on the page")
                     page.evaluate("() => window.__palpate.slices.show(2, false)")
                 page.evaluate("() => { window.__arrivals = []; window.__palpate.onPose(() =>"
                               " window.__arrivals.push(performance.now())); }")
+                feed = thread = None
+                served = bridge.server.stats["http_served"]
                 with SocketClient(bridge.server.ws_url) as client, PoseStream(bridge):
                     time.sleep(1.0)
-                    if label == labels[2]:
-                        feed = ImageFeed(str(image), publish=bridge.server.set_image, log_error=print,
+                    started = time.perf_counter()
+                    if label in (*STREAM_RUNS[2:4], STREAM_RUNS[6]):
+                        publish = bridge.server.set_image if label == STREAM_RUNS[2] else lambda body, meta: None
+                        image_feed.READER_NICE, image_feed.SESSION_OF_ITS_OWN = \
+                            (0, False) if label == STREAM_RUNS[6] else (nice, own)
+                        feed = ImageFeed(str(image), publish=publish, log_error=print,
                                          log_info=lambda line: None).start()
                         feed.set_model(model)
+                    elif label == STREAM_RUNS[4]:
+                        bridge.server.set_image(*copy)
+                    elif label == STREAM_RUNS[5]:
+                        thread = threading.Thread(target=lambda: images.downsample(images.load_image(str(image))))
+                        thread.start()
+                    worker, done = feed or thread, []  # when the read and shrink end
+                    watcher = threading.Thread(target=lambda: (worker.join(600), done.append(time.perf_counter())))
+                    if worker is not None:
+                        watcher.start()
                     time.sleep(seconds - 1.0)
                     on_page = page.evaluate("() => window.__palpate.slices.state().loaded")
+                    parts = bridge.server.stats["http_served"] - served  # the page's files came before
+                if worker is not None:
+                    watcher.join(600)
+                image_feed.READER_NICE, image_feed.SESSION_OF_ITS_OWN = nice, own
                 arrivals = page.evaluate("() => window.__arrivals")
-                runs[label]["client"].append({**stream_stats(client.arrivals), "image_on_page": on_page})
-                runs[label]["page"].append({**stream_stats([t / 1e3 for t in arrivals]), "image_on_page": on_page})
+                seen = {"image_on_page": on_page, "parts_served": parts,
+                        "load_s": done[0] - started if done else None}
+                runs[label]["client"].append({**stream_stats(client.arrivals), **seen})
+                runs[label]["page"].append({**stream_stats([t / 1e3 for t in arrivals]), **seen})
                 page.context.close()
     return runs
 
@@ -271,6 +322,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=6.0, help="measuring window per run")
     parser.add_argument("--rounds", type=int, default=2, help="alternating rounds of each comparison")
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--only", choices=("stream", "load-causes"),
+                        help="only the pose stream's three runs (stream), or the stream without an image beside "
+                             "the load and its two halves apart (load-causes: the read and shrink with nothing "
+                             "served, in the bridge's child and on a thread as before; the parts of a copy "
+                             "shrunk before)")
     args = parser.parse_args(argv)
     if missing_reason():
         print(f"bench/page.py: {missing_reason()}", file=sys.stderr)
@@ -287,31 +343,37 @@ def main(argv: list[str] | None = None) -> int:
                                "triangles": int(model.faces.shape[0])}}
     with tempfile.TemporaryDirectory() as tmp, chromium() as browser:
         image = synthetic_ct(CT_LABELS, Path(tmp) / "ct_1002_synthetic.nii")
-        results["frames"] = bench_frames(browser, model, image, args.seconds, args.rounds)
-        results["first_model"] = bench_first_model(browser, model, trials=3)
-        results["stream"] = bench_stream(browser, model, image, args.seconds, args.rounds)
+        if not args.only:
+            results["frames"] = bench_frames(browser, model, image, args.seconds, args.rounds)
+            results["first_model"] = bench_first_model(browser, model, trials=3)
+        kinds = (STREAM_RUNS[0], STREAM_RUNS[2], STREAM_RUNS[3], STREAM_RUNS[6], STREAM_RUNS[5], STREAM_RUNS[4]) \
+            if args.only == "load-causes" else STREAM_RUNS[:3]
+        results["stream"] = bench_stream(browser, model, image, args.seconds, args.rounds, kinds)
     results["machine"]["load_after"] = os.getloadavg()
-    frames = results["frames"]
-    print("\n| page frame time, MM-WHS 1002 all labels, poses at 60 Hz | frames | p50 ms | mean ms | p90 ms "
-          "| main thread p50 ms: updates / render call / inset |")
-    print("|---|---|---|---|---|---|")
-    for label in ("plain", "clip + slice + 2 measurements"):
-        f = frames[label]
-        print(f"| {label} | {f['frames']} | {f['p50_ms']:.1f} | {f['mean_ms']:.1f} | {f['p90_ms']:.1f} | "
-              f"{' / '.join(f'{part:.1f}' for part in f['parts_p50_ms'])} |")
-    print(f"| ratio (target <= 1.3) | | {frames['ratio_p50']:.2f} | {frames['ratio_mean']:.2f} | | |")
-    first = results["first_model"]
-    print(f"\nfirst model to the page's first frame: median {first['median_s']:.2f} s "
-          f"({', '.join(f'{d:.2f}' for d in first['to_first_frame_s'])}): to the page "
-          f"{first['to_page_median_s']:.2f} s (encode + send), its build {first['build_on_page_median_s']:.2f} s, "
-          f"its first draw {first['first_draw_median_s']:.2f} s; target <= 1 s")
-    print("\n| pose stream at 60 Hz | at | rate Hz | period p50 ms | jitter p99 ms | image on the page in the window |")
-    print("|---|---|---|---|---|---|")
+    if "frames" in results:
+        frames = results["frames"]
+        print("\n| page frame time, MM-WHS 1002 all labels, poses at 60 Hz | frames | p50 ms | mean ms | p90 ms "
+              "| main thread p50 ms: updates / render call / inset |")
+        print("|---|---|---|---|---|---|")
+        for label in ("plain", "clip + slice + 2 measurements"):
+            f = frames[label]
+            print(f"| {label} | {f['frames']} | {f['p50_ms']:.1f} | {f['mean_ms']:.1f} | {f['p90_ms']:.1f} | "
+                  f"{' / '.join(f'{part:.1f}' for part in f['parts_p50_ms'])} |")
+        print(f"| ratio (target <= 1.3) | | {frames['ratio_p50']:.2f} | {frames['ratio_mean']:.2f} | | |")
+        first = results["first_model"]
+        print(f"\nfirst model to the page's first frame: median {first['median_s']:.2f} s "
+              f"({', '.join(f'{d:.2f}' for d in first['to_first_frame_s'])}): to the page "
+              f"{first['to_page_median_s']:.2f} s (encode + send), its build {first['build_on_page_median_s']:.2f} s, "
+              f"its first draw {first['first_draw_median_s']:.2f} s; target <= 1 s")
+    print("\n| pose stream at 60 Hz | at | rate Hz | period p50 ms | jitter p99 ms | image parts served "
+          "| image on the page in the window | read and shrink s |")
+    print("|---|---|---|---|---|---|---|---|")
     for label, where in results["stream"].items():
         for at, runs in where.items():
             for run in runs:
                 print(f"| {label} | {at} | {run.get('rate_hz', 0):.1f} | {run.get('period_p50_ms', 0):.1f} | "
-                      f"{run.get('jitter_p99_ms', 0):.1f} | {'yes' if run['image_on_page'] else 'no'} |")
+                      f"{run.get('jitter_p99_ms', 0):.1f} | {run['parts_served']} | {'yes' if run['image_on_page'] else 'no'} | "
+                      f"{'' if run['load_s'] is None else format(run['load_s'], '.1f')} |")
     print(f"\nload average before / after: {results['machine']['load_before']} / {results['machine']['load_after']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2))
