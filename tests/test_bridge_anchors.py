@@ -11,7 +11,7 @@ import pytest
 
 from msgs_py.anchors import AnchorMarker, anchors_from_msg, anchors_to_msg
 from touch_bridge import protocol
-from touch_bridge.anchors import MAX_ANCHORS, AnchorBook
+from touch_bridge.anchors import MAX_ANCHORS, AnchorBook, amend_with_pericardium
 from touch_bridge.bridge_core import BridgeCore
 from touch_bridge.rerun_view import RerunView
 from touch_bridge.synthetic import sphere_model
@@ -93,6 +93,28 @@ def test_the_current_models_anchors_reach_the_page_with_their_total_force(model)
     core.close()
 
 
+def test_the_pericardiums_force_goes_with_the_readout_apart_from_the_anchors(model):
+    core = _core(model)
+    core.on_anchors(*_markers(model))
+    pull, springs = np.array([0.0, 0.0, 0.012]), np.array([0.0, 0.009, 0.0])
+    core.on_force("anchor0", pull)
+    core.on_force("pericardium", springs)
+    _poses(core, model)
+    status = amend_with_pericardium(core.page.status[-1], core.forces())
+    assert status["pericardium_mN"] == pytest.approx(9.0, abs=0.01)
+    assert status["anchors_mN"] == pytest.approx(12.0, abs=0.01)  # not in the anchors' sum
+    # the status after the anchors' last force clears the readout: no pericardium line stays
+    core.on_force("anchor0", np.zeros(3))
+    _poses(core, model)
+    assert core.page.status[-1] == {"touches": []}
+    assert amend_with_pericardium(core.page.status[-1], core.forces()) == {"touches": []}
+    # with a touch's force the readout is on, and the pericardium's line with it
+    assert amend_with_pericardium({"touches": [{"id": "web1/0"}]}, core.forces())["pericardium_mN"] == 9.0
+    core.on_force("pericardium", np.zeros(3))
+    assert "pericardium_mN" not in amend_with_pericardium({"touches": [{"id": "web1/0"}]}, core.forces())
+    core.close()
+
+
 def test_anchors_of_another_version_wait_for_their_model_and_a_new_model_clears_them(model):
     core = _core(model)
     other = dataclasses.replace(model, cut_history=[{"note": "cut"}])
@@ -148,6 +170,7 @@ def test_rerun_gets_the_anchor_points_and_their_force_arrows(model, tmp_path):
     _poses(core, model)
     core.on_anchors(*_markers(model))
     core.on_force("anchor1", np.array([0.0, 0.0, -0.02]))
+    core.on_force("pericardium", np.array([0.0, 0.007, 0.0]))
     _poses(core, model)
     _poses(core, model)  # the points go once, with the first frame after the change
     path = tmp_path / "anchors.rrd"
@@ -171,6 +194,13 @@ def test_rerun_gets_the_anchor_points_and_their_force_arrows(model, tmp_path):
     np.testing.assert_allclose(origins[-1][0], core.anchors_shown()[1].centre, atol=1e-7)
     forces = [c for c in chunks if c.entity_path == "/forces/anchor1"]
     assert forces, "the anchor's force is plotted as a pin's"
+    plotted = []  # the pericardium's beside it, in mN (no arrow: it has no one point)
+    for chunk in (c for c in chunks if c.entity_path == "/forces/pericardium"):
+        table = chunk.to_record_batch()
+        column = [name for name in table.schema.names if name.endswith("Scalars:scalars")][0]
+        plotted += [row for row in table.column(column).to_pylist() if row is not None]
+    assert plotted and np.ravel(plotted)[-1] == pytest.approx(7.0)
+    assert len(origins[-1]) == 1
     core.close()
     view.close()
 
@@ -190,6 +220,15 @@ def _publishers(ros):
     anchors = ros.node.create_publisher(MarkerArray, names.anchors_topic(), qos.ANCHORS)
     force = ros.node.create_publisher(WrenchStamped, names.touch_force_topic("anchor0"), qos.FORCE)
     return anchors, force
+
+
+def _pericardium_publisher(ros):
+    from geometry_msgs.msg import WrenchStamped
+
+    from msgs_py import names, qos
+    from msgs_py.values import PERICARDIUM_ID
+
+    return ros.node.create_publisher(WrenchStamped, names.touch_force_topic(PERICARDIUM_ID), qos.FORCE)
 
 
 @pytest.mark.ros
@@ -221,6 +260,28 @@ def test_the_node_shows_the_sims_anchors_and_their_force_on_the_page(ros, model)
     sent = [text for text in texts if text["type"] == "anchors"]
     assert sent and [a["id"] for a in sent[0]["anchors"]] == ["anchor0", "anchor1"]
     assert node.stats()["anchors"] == 2
+    # the pericardium's force: its own field of the page's status, beside the anchors'
+    pericardium_pub = _pericardium_publisher(ros)
+
+    statuses = []
+    with connect(node.server.ws_url, origin=f"http://127.0.0.1:{node.server.port}", open_timeout=5) as ws:
+
+        def pericardium_sent():
+            force_pub.publish(codecs.wrench_to_msg(force))
+            pericardium_pub.publish(codecs.wrench_to_msg(np.array([0.0, 0.0, 0.002])))
+            try:
+                while True:  # what has come so far
+                    frame = ws.recv(timeout=0)
+                    if isinstance(frame, str) and json.loads(frame)["type"] == "status":
+                        statuses.append(json.loads(frame))
+            except TimeoutError:
+                pass
+            return any("pericardium_mN" in text for text in statuses)
+
+        ros.spin_until(pericardium_sent, what="the pericardium's force in the page's status")
+    status = [text for text in statuses if "pericardium_mN" in text][0]
+    assert status["pericardium_mN"] == pytest.approx(2.0, abs=0.01)
+    assert status["anchors_mN"] == pytest.approx(5.0, abs=0.01)
 
 
 @pytest.mark.ros

@@ -1,5 +1,5 @@
-"""The sim's anchors in real headless Chromium: slate dots at the held points, the anchors' force in
-the readout, and a finger on a dot grabs the surface under it."""
+"""The sim's anchors in real headless Chromium: slate dots at the held points, the anchors' force and
+the pericardium's in the readout, and a finger on a dot grabs the surface under it."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from browser_helpers import PageBridge, missing_reason, open_page, wait_for
 from msgs_py.anchors import AnchorMarker, anchors_from_msg, anchors_to_msg
 from page_fixtures import ball, browser  # noqa: F401 - fixtures
 from page_models import OUTER_R
+from touch_bridge.anchors import amend_with_pericardium
 from touch_bridge.server import WEB_ROOT
 
 pytestmark = [
@@ -38,6 +39,8 @@ def shown(browser, ball):
     """A page on the ball with its two anchors shown (and no other errors on the page)."""
     errors: list[str] = []
     with PageBridge(ball) as bridge:
+        # as the bridge node has its server amend each status (BridgeNode.amend_status)
+        bridge.server.amend_status = lambda status: amend_with_pericardium(status, bridge.core.forces())
         assert bridge.core.on_anchors(*_anchors(ball))
         page = open_page(browser, bridge.url, errors=errors)
         page.wait_for_function("() => window.__palpate.anchors.state().drawn")
@@ -80,13 +83,31 @@ def test_the_dots_are_drawn_at_the_anchor_points(shown, ball):
     assert far and not any(_has_dot(_region(page, x, y, half=2)) for x, y in far)
 
 
+def _forces_then_frame(bridge, ball, **forces) -> None:
+    """The sim's forces (``id=(3,) N``), then a pose frame: the status that carries them."""
+    for touch_id, force in forces.items():
+        bridge.core.on_force(touch_id, np.asarray(force, dtype=float))
+    bridge.core.on_poses(ball.version, ball.particles, np.tile(IDENTITY, (ball.n_particles, 1)))
+
+
 def test_the_readout_shows_the_anchors_total_force(shown, ball):
     bridge, page = shown
-    bridge.core.on_force("anchor0", np.array([0.0, 0.003, 0.0]))
-    bridge.core.on_force("anchor1", np.array([0.0, 0.0, 0.004]))
-    bridge.core.on_poses(ball.version, ball.particles, np.tile(IDENTITY, (ball.n_particles, 1)))
+    _forces_then_frame(bridge, ball, anchor0=[0.0, 0.003, 0.0], anchor1=[0.0, 0.0, 0.004])
     page.wait_for_function("() => window.__palpate.anchors.forcesText().includes('anchors: 5.0 mN')")
     assert page.is_visible("#forces")
+
+
+def test_the_readout_shows_the_pericardiums_force_on_its_own_line(shown, ball):
+    bridge, page = shown
+    _forces_then_frame(bridge, ball, anchor0=[0.0, 0.003, 0.0], pericardium=[0.006, 0.0, 0.008])
+    page.wait_for_function("() => window.__palpate.anchors.forcesText().includes('pericardium')")
+    lines = page.evaluate("() => window.__palpate.anchors.forcesText()").split("\n")
+    assert lines == ["anchors: 3.0 mN", "held by the pericardium: 10.0 mN"]
+    assert page.is_visible("#forces")
+    # the anchors' last force clears the readout, the pericardium's line with it
+    _forces_then_frame(bridge, ball, anchor0=[0.0, 0.0, 0.0])
+    page.wait_for_function("() => window.__palpate.anchors.forcesText() === ''")
+    assert not page.is_visible("#forces")
 
 
 def test_a_touch_on_a_dot_grabs_the_surface(shown, ball):

@@ -18,6 +18,12 @@ id>``.  The bridge node decodes the message; :class:`AnchorBook` keeps what it s
 The page draws the points as dots and shows the anchors' total reaction force (the magnitude of
 their forces' sum: what holds the heart against the fingers) beside the touches' forces; Rerun
 gets ``heart/anchors`` and an arrow at each anchor's centre.
+
+With ``anchor: auto`` the sim also holds the heart by its pericardium (springs over the surface,
+touch id ``pericardium``, ``msgs_py.values.PERICARDIUM_ID``), whose reaction force it publishes
+beside the anchors' on ``/palpate_sim/touch_force/pericardium``.  The page shows it on a line of
+its own (``pericardium_mN`` in the status, :func:`amend_with_pericardium`); Rerun plots it as
+``forces/pericardium`` beside ``forces/anchor<n>`` (no arrow: it has no one point).
 """
 
 from __future__ import annotations
@@ -28,9 +34,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from msgs_py.anchors import AnchorMarker
-from msgs_py.values import is_anchor_id
+from msgs_py.values import PERICARDIUM_ID, is_anchor_id
 
-__all__ = ["MAX_ANCHORS", "MAX_ANCHOR_POINTS", "MAX_COORDINATE_M", "Anchor", "AnchorBook"]
+__all__ = ["MAX_ANCHORS", "MAX_ANCHOR_POINTS", "MAX_COORDINATE_M", "Anchor", "AnchorBook", "amend_with_pericardium"]
 
 #: More anchors than this in one message is refused (the sim's rules find a handful).
 MAX_ANCHORS = 64
@@ -118,3 +124,20 @@ class AnchorBook:
         held = [np.asarray(forces[anchor.anchor_id], dtype=np.float64) for anchor in anchors
                 if anchor.anchor_id in forces]
         return np.sum(held, axis=0) if held else None
+
+
+def amend_with_pericardium(status: dict, forces: dict) -> dict:
+    """``status`` (a page status, ``BridgeCore.on_poses``'s) with ``pericardium_mN``, the magnitude
+    of the pericardium's recent reaction force in ``forces`` (``BridgeCore.forces()``: ``{id:
+    (point, force N)}``) in mN, when the status carries the force readout (touches, or the
+    anchors' force) and the sim reports one; else ``status`` as it is.
+
+    Only with the readout: the bridge sends statuses while there are touches or anchor forces,
+    and the one after the last of them clears the readout -- a pericardium line in that one
+    would stay on the page.  The pericardium and the anchors come and go together
+    (``anchor: auto``), so its line shows whenever theirs does.
+    """
+    entry = forces.get(PERICARDIUM_ID)
+    if entry is None or not (status.get("touches") or "anchors_mN" in status):
+        return status
+    return {**status, "pericardium_mN": round(float(np.linalg.norm(entry[1])) * 1e3, 2)}

@@ -47,9 +47,10 @@ from msgs_py.anchors import anchors_from_msg
 from msgs_py.diagnostics import BadInputLog, Level
 from msgs_py.node_params import parameter_descriptor
 from msgs_py.process import spin_node
-from msgs_py.values import Stroke, TouchEvent
+from msgs_py.values import PERICARDIUM_ID, Stroke, TouchEvent
 
 from . import raycast, skin
+from .anchors import amend_with_pericardium
 from .bridge_core import BridgeCore
 from .rerun_view import RerunView
 from .script import load_script
@@ -246,7 +247,8 @@ class BridgeNode(Node):
                                       max_frame_bytes=values["max_frame_bytes"],
                                       max_clients=values["max_clients"], token=values["token"] or None,
                                       on_message=self.core.on_page_message,
-                                      on_disconnect=self.core.on_page_disconnect)
+                                      on_disconnect=self.core.on_page_disconnect,
+                                      amend_status=self.amend_status)
             self.core.page = self.server
 
         self.image = None
@@ -290,6 +292,10 @@ class BridgeNode(Node):
         if self.viewer_input is not None:
             self.get_logger().info(f"Rerun web viewer with click input: {self.viewer_input.url}")
         self.get_logger().info(f"bridge up (rerun: {values['rerun']}, script: {values['script_path'] or 'none'})")
+
+    def amend_status(self, status: dict) -> dict:
+        """The page's status with the pericardium's force (``anchors.amend_with_pericardium``)."""
+        return amend_with_pericardium(status, self.core.forces())
 
     # -- subscriptions ----------------------------------------------------------------------
     def _on_dual_model(self, msg: UInt8MultiArray) -> None:
@@ -343,8 +349,10 @@ class BridgeNode(Node):
         except ValueError as error:
             self._bad.report("anchors", str(error))
             return
-        for anchor in anchors:  # at once: the topic discovery would find them a period later
-            self._follow_force(names.touch_force_topic(anchor.anchor_id), anchor.anchor_id)
+        # at once: the topic discovery would find them a period later (the pericardium's, where
+        # the sim has one, comes with its anchors: anchor auto)
+        for touch_id in [anchor.anchor_id for anchor in anchors] + [PERICARDIUM_ID] * bool(anchors):
+            self._follow_force(names.touch_force_topic(touch_id), touch_id)
         ids = ", ".join(f"{anchor.anchor_id} ({anchor.why})" for anchor in anchors) or "none"
         self.get_logger().info(f"anchors of model version {version}: {ids}"
                                + ("" if current else "; shown once that model is in"))
@@ -503,6 +511,8 @@ class BridgeNode(Node):
         SIGTERM itself so that rclpy does not shut the context down first.
         """
         self._stop_device()
+        if self.image is not None:
+            self.image.close()  # a reader's child still at work ends here
         if self.viewer_input is not None:
             self.viewer_input.stop()
             self.viewer_input = None

@@ -322,7 +322,7 @@ let serverTouches = false; // once the bridge reports touches, its word wins ove
 
 const ownIds = new Set(); // touch ids this page sent (the bridge reports them with a client prefix)
 
-function showServerTouches(touches, anchorsMilliNewton) {
+function showServerTouches(touches, anchorsMilliNewton, pericardiumMilliNewton) {
   serverTouches = true;
   const seen = new Set();
   for (const touch of touches) {
@@ -336,24 +336,24 @@ function showServerTouches(touches, anchorsMilliNewton) {
     markers.get(key).own = own;
   }
   for (const id of [...markers.keys()]) if (!seen.has(id)) dropMarker(id);
-  showForces(touches, anchorsMilliNewton);
+  showForces(touches, anchorsMilliNewton, pericardiumMilliNewton);
 }
 
-// The sim's reaction force of each touch and pin, and the anchors' together, as the bridge
-// reports them (mN).
+// The sim's reaction force of each touch and pin, the anchors' together and the pericardium's
+// (its springs over the surface, with `anchor: auto`), as the bridge reports them (mN).
+const finite = (value) => typeof value === 'number' && Number.isFinite(value);
 const forcesBox = document.getElementById('forces');
 
-function showForces(touches, anchorsMilliNewton) {
+function showForces(touches, anchorsMilliNewton, pericardiumMilliNewton) {
   const lines = [];
   for (const touch of touches) {
-    if (typeof touch.force_mN !== 'number' || !Number.isFinite(touch.force_mN)) continue;
+    if (!finite(touch.force_mN)) continue;
     const full = String(touch.id);
     const name = ownIds.has(full.slice(full.lastIndexOf('/') + 1)) ? 'your touch' : full;
     lines.push(`${touch.pinned ? 'pin' : 'touch'} ${name}: ${touch.force_mN.toFixed(1)} mN`);
   }
-  if (typeof anchorsMilliNewton === 'number' && Number.isFinite(anchorsMilliNewton)) {
-    lines.push(`anchors: ${anchorsMilliNewton.toFixed(1)} mN`);
-  }
+  if (finite(anchorsMilliNewton)) lines.push(`anchors: ${anchorsMilliNewton.toFixed(1)} mN`);
+  if (finite(pericardiumMilliNewton)) lines.push(`held by the pericardium: ${pericardiumMilliNewton.toFixed(1)} mN`);
   forcesBox.textContent = lines.join('\n');
   forcesBox.style.whiteSpace = 'pre';
   // below the toolbar, which wraps (the status onto a second row) on a narrow screen
@@ -409,7 +409,7 @@ function onText(text) {
   if (message.type === 'welcome') { clientId = message.client; if (message.limits) limits = message.limits; }
   else if (message.type === 'status') {
     if (typeof message.text === 'string') statusText = message.text;
-    if (Array.isArray(message.touches)) showServerTouches(message.touches, message.anchors_mN);
+    if (Array.isArray(message.touches)) showServerTouches(message.touches, message.anchors_mN, message.pericardium_mN);
   } else if (message.type === 'image') {
     slices.onMessage(message);
   } else if (message.type === 'anchors') {
