@@ -352,8 +352,11 @@ def test_page_drag_moves_particles_of_the_real_sim(ros, camera):
 
     sim_node = pytest.importorskip("dual_model_sim.sim_node")
     model = sphere_model(radius=RADIUS, n_lat=16, n_lon=24, particles=120, seed=5)
-    ros.add(sim_node.SimNode(context=ros.context))
-    node = _bridge(ros)
+    sim = ros.add(sim_node.SimNode(context=ros.context))
+    # keep-alives on, as a page's bridge sends them for a held finger (keep_alive_s' default):
+    # without them the sim ends the touch 3 s (touch_timeout_s) after the drag's last move, and
+    # the test then held only where the particles got within those 3 s on a loaded machine
+    node = _bridge(ros, keep_alive_s=0.5)
     poses = ros_helpers.subscribe(ros, PointCloud2, names.PARTICLE_POSES, qos.POSES_SUBSCRIBER)
     model_pub = ros.node.create_publisher(UInt8MultiArray, names.DUAL_MODEL, qos.MODEL)
     model_pub.publish(codecs.model_to_msg(model))
@@ -373,6 +376,7 @@ def test_page_drag_moves_particles_of_the_real_sim(ros, camera):
                 float(np.mean(frame.positions[near, 0] - model.particles[near, 0])) > 0.005
 
         ros.spin_until(moved, timeout_s=15.0, what="the touched particles to follow the finger (+x)")
+        assert sim.session.stats()["touches_timed_out"] == 0  # the finger's touch, not a timed-out one
         ws.send(json.dumps(_touch("up", 1, camera, 380, 240)))
 
 
