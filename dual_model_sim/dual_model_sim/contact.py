@@ -456,7 +456,8 @@ class ProbeSet:
         less deep: F / (2 E*) · (3 / (2 a) − 1 / b), E* = E / (1 − ν²) of the particles
         under the patch, L the cube root of their volume (``total``, ``volume``, ``modulus``:
         the sums of the patch's weights, and of them times the particles' volume and modulus,
-        :func:`~dual_model_sim.contact_kernels.patch_means`).  Fine particles (b ≥ 2a/3) need none.
+        :func:`~dual_model_sim.contact_kernels.patch_means`).  Fine particles (b ≤ 2a/3: the
+        contact spans them) need none.
         """
         if force <= 0.0 or total <= 0.0:
             return 0.0
