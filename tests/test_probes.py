@@ -294,10 +294,11 @@ def test_a_stretched_bar_narrows_by_poissons_ratio(poisson_ratio):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("radius_mm, poisson_ratio", [(5, 0.45), (5, 0.49), (3, 0.45)])
+@pytest.mark.parametrize("radius_mm, poisson_ratio", [(5, 0.45), (5, 0.49), (3, 0.45), (8, 0.45)])
 def test_the_block_pressed_by_a_sphere_is_within_20_percent_of_fe_contact(radius_mm, poisson_ratio):
     # Fails without the fine contact surface (contact_surface.py: a 3 mm sphere read 0.43-0.56 x FE
-    # on the reduced mesh's vertices alone) or without the sub-particle compliance (1.2-1.8 x FE).
+    # on the reduced mesh's vertices alone) or without the sub-particle compliance (1.2-1.8 x FE);
+    # the 8 mm sphere's counts were 21 % apart with a hard switch between particle and contact size.
     case = contact_cases.block()
     radius, depth = radius_mm * MM, 1 * MM
     reference = case.fem_force(radius, depth, poisson_ratio).force

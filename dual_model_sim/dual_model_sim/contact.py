@@ -54,8 +54,11 @@ REACH_SLACK = 1.5
 #: the surface have moved that much (a Verlet list: the gathering cost 0.8 ms a step).
 CANDIDATE_SLACK = 0.25
 #: κ of the sub-particle compliance: the particles near a contact indent like a flat punch of
-#: radius κ L (L = their size); fitted once on the block (docs/simulation.md, "Probes").
-LOCAL_SPREAD = 1.2
+#: radius κ L (L = their size), blended with the contact's own 2a/3 (exponent :data:`BLEND`);
+#: fitted once on the block (docs/simulation.md, "Probes").
+LOCAL_SPREAD = 1.1
+#: Exponent of that blend: the punch's radius is ((κ L)^n + (2a/3)^n)^(1/n).
+BLEND = 4.0
 #: How far (in radii) a vertex may move after the contact's visit within one iteration, beyond
 #: which a triangle can be ruled out of the guard from where its corner was seen (contact_kernels).
 REJECT_SLACK = 0.1
@@ -447,17 +450,19 @@ class ProbeSet:
     def _local_depth(self, state: ProbeState, force: float, total: float, volume: float, modulus: float) -> float:
         """The indentation under the probe that the particles cannot show, m (0 without contact).
 
-        Particles of size L resolve no deformation finer than themselves: pressed through
-        the skinning, the patch under the probe moves like a flat punch of radius b = κ L
-        (:data:`LOCAL_SPREAD`), whose near field gives F / (2 E* b); a sphere of radius R
-        carrying F on a half-space sinks (Hertz) a²/R = F / ((4/3) E* a) with
-        a = (3 F R / (4 E*))^(1/3).  The difference, where positive, is what the surface
-        gives beyond the particles, so the probe acts on the skinned surface that much
-        less deep: F / (2 E*) · (3 / (2 a) − 1 / b), E* = E / (1 − ν²) of the particles
-        under the patch, L the cube root of their volume (``total``, ``volume``, ``modulus``:
-        the sums of the patch's weights, and of them times the particles' volume and modulus,
-        :func:`~dual_model_sim.contact_kernels.patch_means`).  Fine particles (b ≤ 2a/3: the
-        contact spans them) need none.
+        A sphere of radius R carrying F on a half-space sinks (Hertz) a²/R = F / ((4/3) E* a),
+        a = (3 F R / (4 E*))^(1/3): as much as a flat punch of radius 2a/3 (F / (2 E* b)).
+        Particles of size L resolve no deformation finer than themselves: pressed through the
+        skinning, the patch under the probe moves like a flat punch of radius b = κ L
+        (:data:`LOCAL_SPREAD`) where the contact is smaller than them, and like the contact's
+        own 2a/3 where it spans many; between the two, b = ((κ L)^n + (2a/3)^n)^(1/n)
+        (n = :data:`BLEND`: a hard switch, max(κ L, 2a/3), put the counts on either side of it
+        25-30 % apart).  The difference from Hertz is what the surface gives beyond the
+        particles, so the probe acts on the skinned surface that much less deep:
+        F / (2 E*) · (3 / (2 a) − 1 / b), E* = E / (1 − ν²) of the particles under the patch,
+        L the cube root of their volume (``total``, ``volume``, ``modulus``: the sums of the
+        patch's weights, and of them times the particles' volume and modulus,
+        :func:`~dual_model_sim.contact_kernels.patch_means`).
         """
         if force <= 0.0 or total <= 0.0:
             return 0.0
@@ -467,7 +472,8 @@ class ProbeSet:
             return 0.0
         plane = modulus / (1.0 - self._poisson ** 2)
         a = (3.0 * force * state.radius / (4.0 * plane)) ** (1.0 / 3.0)
-        depth = force / (2.0 * plane) * (1.5 / a - 1.0 / (LOCAL_SPREAD * size))
+        punch = ((LOCAL_SPREAD * size) ** BLEND + (2.0 * a / 3.0) ** BLEND) ** (1.0 / BLEND)
+        depth = force / (2.0 * plane) * (1.5 / a - 1.0 / punch)
         return min(max(depth, 0.0), 0.5 * state.radius)
 
     def restore(self, probes) -> None:
