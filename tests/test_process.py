@@ -77,3 +77,26 @@ def test_a_users_own_malloc_settings_are_left_alone(monkeypatch):
     monkeypatch.delenv("MALLOC_ARENA_MAX")
     monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.mmap_threshold=65536")
     assert process.user_malloc_settings() == ["GLIBC_TUNABLES"] and process.tune_malloc() is False
+
+
+def test_exit_now_joins_threads_runs_the_atexit_handlers_and_exits_with_the_code(tmp_path):
+    # a node's main ends with exit_now: what must happen at exit still happens, only the
+    # interpreter's teardown of its modules is skipped
+    script = f"""
+import atexit, pathlib, threading, time
+from msgs_py.process import exit_now
+out = pathlib.Path({str(tmp_path)!r})
+atexit.register(lambda: (out / "atexit").write_text("ran"))
+def late():
+    time.sleep(0.3)
+    (out / "thread").write_text("joined")
+threading.Thread(target=late).start()
+print("before", flush=False)
+exit_now(3)
+print("never")
+"""
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 3, done.stderr
+    assert done.stdout == "before\n"  # flushed, and nothing after it ran
+    assert (tmp_path / "atexit").read_text() == "ran"
+    assert (tmp_path / "thread").read_text() == "joined"

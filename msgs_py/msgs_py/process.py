@@ -44,7 +44,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["STARTUP_ERROR_STATUS", "StartupError", "configure_node_process", "exit_on_startup_error",
+__all__ = ["STARTUP_ERROR_STATUS", "StartupError", "configure_node_process", "exit_now", "exit_on_startup_error",
            "limit_blas_threads", "spin_node", "startup_error_message", "tune_malloc", "user_malloc_settings"]
 
 #: Exit status of a node executable that cannot start.
@@ -187,6 +187,30 @@ def exit_on_startup_error(name: str | None = None) -> Iterator[None]:
             raise
         _log_error(name or _executable_name(), f"cannot start: {message}")
         raise SystemExit(STARTUP_ERROR_STATUS) from None
+
+
+def exit_now(code: int = 0) -> None:
+    """End a node's process now that it has shut down: what the interpreter's exit does that
+    matters (non-daemon threads joined, the ``atexit`` handlers: logging, recordings, a
+    coverage run's data, multiprocessing's children), then ``os._exit(code)``.
+
+    It skips the interpreter's teardown of its modules, which for a process that has loaded
+    numba's compiled kernels took 0.3–0.5 s here (the bridge: 0.53 s after ``main`` returned,
+    a bare rclpy node 0.19 s): half of the bridge's exit after SIGTERM, which is to be under 2 s
+    on a busy machine.  Only for a node executable's ``main``, never in a process that goes on.
+    """
+    import atexit
+
+    shutdown = getattr(threading, "_shutdown", None)
+    if shutdown is not None:
+        shutdown()
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 def spin_node(make_node: Callable[[], Any], args: Sequence[str] | None = None, *,

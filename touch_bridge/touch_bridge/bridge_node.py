@@ -46,7 +46,7 @@ from msgs_py import codecs, diagnostics, names, qos
 from msgs_py.anchors import anchors_from_msg
 from msgs_py.diagnostics import BadInputLog, Level
 from msgs_py.node_params import parameter_descriptor
-from msgs_py.process import spin_node
+from msgs_py.process import exit_now, spin_node
 from msgs_py.values import PERICARDIUM_ID, Stroke, TouchEvent
 
 from . import raycast, skin
@@ -542,6 +542,7 @@ def main(args: Sequence[str] | None = None) -> int:
     one ``[ERROR]`` line and exits with status 2.
     """
     spin_node(BridgeNode, args, name=names.BRIDGE_NODE, own_signals=True)
+    exit_now(0)  # skips the interpreter's teardown of numba's kernels (0.3-0.5 s)
     return 0
 
 
