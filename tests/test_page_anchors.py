@@ -10,7 +10,6 @@ from browser_helpers import PageBridge, missing_reason, open_page, wait_for
 from msgs_py.anchors import AnchorMarker, anchors_from_msg, anchors_to_msg
 from page_fixtures import ball, browser  # noqa: F401 - fixtures
 from page_models import OUTER_R
-from touch_bridge.anchors import amend_with_pericardium
 from touch_bridge.server import WEB_ROOT
 
 pytestmark = [
@@ -39,8 +38,6 @@ def shown(browser, ball):
     """A page on the ball with its two anchors shown (and no other errors on the page)."""
     errors: list[str] = []
     with PageBridge(ball) as bridge:
-        # as the bridge node has its server amend each status (BridgeNode.amend_status)
-        bridge.server.amend_status = lambda status: amend_with_pericardium(status, bridge.core.forces())
         assert bridge.core.on_anchors(*_anchors(ball))
         page = open_page(browser, bridge.url, errors=errors)
         page.wait_for_function("() => window.__palpate.anchors.state().drawn")

@@ -127,7 +127,7 @@ class AnchorBook:
 
 
 def amend_with_pericardium(status: dict, forces: dict) -> dict:
-    """``status`` (a page status, ``BridgeCore.on_poses``'s) with ``pericardium_mN``, the magnitude
+    """``status`` (the page status ``BridgeCore.on_poses`` sends) with ``pericardium_mN``, the magnitude
     of the pericardium's recent reaction force in ``forces`` (``BridgeCore.forces()``: ``{id:
     (point, force N)}``) in mN, when the status carries the force readout (touches, or the
     anchors' force) and the sim reports one; else ``status`` as it is.

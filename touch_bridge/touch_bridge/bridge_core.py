@@ -37,7 +37,7 @@ from .camera import Camera
 from msgs_py.values import BEGIN, END, MOVE, Stroke, TouchEvent
 
 from . import protocol
-from .anchors import Anchor, AnchorBook
+from .anchors import Anchor, AnchorBook, amend_with_pericardium
 from .mapping import TouchMapper
 from .page_views import PageViews
 from .script import Script, ScriptPlayer
@@ -217,10 +217,11 @@ class BridgeCore:
             cost.rerun = t_rerun - t_skin
             if self.page is not None:
                 self.page.send_poses(version, positions, orientations)
-                markers, anchors_mN = self.touch_markers(), self.anchor_force_mN()
+                markers, forces = self.touch_markers(), self.forces()
+                anchors_mN = self.anchor_force_mN(forces)
                 if markers or anchors_mN is not None or self._status_sent:
                     extra = {} if anchors_mN is None else {"anchors_mN": anchors_mN}
-                    self.page.send_status({"touches": markers, **extra})
+                    self.page.send_status(amend_with_pericardium({"touches": markers, **extra}, forces))
                     self._status_sent = bool(markers) or anchors_mN is not None
             end = time.perf_counter()
             cost.page = end - t_rerun
@@ -289,10 +290,10 @@ class BridgeCore:
         with self._lock:
             return self._anchors_shown
 
-    def anchor_force_mN(self) -> float | None:
+    def anchor_force_mN(self, forces: dict | None = None) -> float | None:
         """The magnitude of the sum of the shown anchors' recent reaction forces [mN], or None
-        when the sim reports none."""
-        forces = {tid: force for tid, (_, force) in self.forces().items()}
+        when the sim reports none (``forces``: :meth:`forces`, taken now when not given)."""
+        forces = {tid: force for tid, (_, force) in (self.forces() if forces is None else forces).items()}
         total = AnchorBook.total_force(self.anchors_shown(), forces)
         return None if total is None else round(float(np.linalg.norm(total)) * 1e3, 2)
 

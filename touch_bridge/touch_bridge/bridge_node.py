@@ -50,7 +50,6 @@ from msgs_py.process import exit_now, spin_node
 from msgs_py.values import PERICARDIUM_ID, Stroke, TouchEvent
 
 from . import raycast, skin
-from .anchors import amend_with_pericardium
 from .bridge_core import BridgeCore
 from .rerun_view import RerunView
 from .script import load_script
@@ -247,8 +246,7 @@ class BridgeNode(Node):
                                       max_frame_bytes=values["max_frame_bytes"],
                                       max_clients=values["max_clients"], token=values["token"] or None,
                                       on_message=self.core.on_page_message,
-                                      on_disconnect=self.core.on_page_disconnect,
-                                      amend_status=self.amend_status)
+                                      on_disconnect=self.core.on_page_disconnect)
             self.core.page = self.server
 
         self.image = None
@@ -292,10 +290,6 @@ class BridgeNode(Node):
         if self.viewer_input is not None:
             self.get_logger().info(f"Rerun web viewer with click input: {self.viewer_input.url}")
         self.get_logger().info(f"bridge up (rerun: {values['rerun']}, script: {values['script_path'] or 'none'})")
-
-    def amend_status(self, status: dict) -> dict:
-        """The page's status with the pericardium's force (``anchors.amend_with_pericardium``)."""
-        return amend_with_pericardium(status, self.core.forces())
 
     # -- subscriptions ----------------------------------------------------------------------
     def _on_dual_model(self, msg: UInt8MultiArray) -> None:

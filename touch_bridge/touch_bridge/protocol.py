@@ -34,7 +34,8 @@ and binary frames, little-endian, every section 4-byte aligned.
 
 ``status`` carries ``text``, ``touches`` (``[{"id", "target": [3], "pinned", "force_mN"?}]``)
 and, while the sim reports anchor forces, ``anchors_mN``: the magnitude of the sum of the
-shown anchors' reaction forces, in mN.
+shown anchors' reaction forces, in mN; with the readout (touches or ``anchors_mN``) and while
+the sim reports one, ``pericardium_mN``: the pericardium's (``anchors.amend_with_pericardium``).
 
 Anchors frame (text, after each change of the anchors the page should show, kept for pages
 that join later; :func:`encode_anchors_text`)::

@@ -172,18 +172,13 @@ class TouchServer:
         Per-client sustained message rate (burst twice that); excess is dropped.
     web_root : path, optional
         Folder of the page (default: the package's ``web/``).
-    amend_status : callable(status: dict) -> dict, optional
-        Called with each status :meth:`send_status` is given, on the caller's thread; what it
-        returns is sent (the bridge node adds the pericardium's force,
-        ``anchors.amend_with_pericardium``).  Settable later as the attribute.
     """
 
     def __init__(self, *, host: str = "127.0.0.1", port: int = 0, allowed_origins: Sequence[str] | None = None,
                  max_frame_bytes: int = 65536, max_clients: int = 8, token: str | None = None,
                  on_message: Callable[[str, dict], None] | None = None,
                  on_disconnect: Callable[[str], None] | None = None,
-                 max_messages_per_s: float = 2000.0, web_root: str | Path | None = None,
-                 amend_status: Callable[[dict], dict] | None = None) -> None:
+                 max_messages_per_s: float = 2000.0, web_root: str | Path | None = None) -> None:
         if not isinstance(host, str) or not host:
             raise ValueError("TouchServer: host must be a non-empty string")
         if not (isinstance(port, int) and 0 <= port <= 65535):
@@ -206,7 +201,6 @@ class TouchServer:
         self.token = token
         self.on_message = on_message
         self.on_disconnect = on_disconnect
-        self.amend_status = amend_status
         self.max_messages_per_s = float(max_messages_per_s)
         self.web_root = Path(web_root).resolve() if web_root is not None else WEB_ROOT
         self.stats = {"http_served": 0, "http_refused": 0, "ws_accepted": 0, "ws_refused": 0,
@@ -345,8 +339,6 @@ class TouchServer:
         """
         if not isinstance(status, dict):
             raise ValueError("send_status: status must be a dict")
-        if self.amend_status is not None:
-            status = self.amend_status(status)
         text = protocol.encode_text("status", **status)
         self._status_text = text
         self._call(self._fan_text, text)
