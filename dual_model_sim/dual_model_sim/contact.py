@@ -365,11 +365,12 @@ class ProbeSet:
             near = self._near(state, positions, margin + step + room)
             ids, faces, bones, weights, offsets, points = self._patch(
                 state, self._faces_of(near, face_ptr, face_of), positions, rotations, margin + room, before)
-            corners = points[np.searchsorted(ids, faces)]  # (C, 3, 3) rest
+            local = np.searchsorted(ids, faces)  # the triangles as rows of ``ids``
+            corners = points[local]  # (C, 3, 3) rest
             sizes.append(float(np.linalg.norm(corners - np.roll(corners, 1, axis=1), axis=2).max())
                          if len(faces) else 0.0)  # the longest edge, at rest
             rows.append((p, ids))
-            face_rows.append((p, np.searchsorted(ids, faces) + start))
+            face_rows.append((p, local + start))
             parts.append((bones, weights, offsets))
             start += len(ids)
         bones, weights, offsets = (np.concatenate([part[i] for part in parts]) for i in range(3))

@@ -548,11 +548,7 @@ class Simulation:
         d2 = np.einsum("ij,ij->i", x - p, x - p)
         grab = self._grab_ball(p, x, np.sqrt(d2)) if self._params.touch_radius > 0.0 else None
         if grab is None:
-            k = min(self._params.touch_particles, self.n_particles)
-            order = np.lexsort((np.arange(d2.shape[0]), d2))[:k].astype(np.int32)
-            rot = _matrices(self._q[self._rank[order]])
-            offsets = np.einsum("kji,kj->ki", rot, p - x[order])  # R_jᵀ (p - x_j)
-            grab = order, offsets, np.zeros((k, 3)), np.ones(k)
+            grab = self._grab_nearest(p, x, d2, self.n_particles)
         particles, offsets, goals, shares = grab
         held = self._anchored()
         if held is not None and held[particles].any():
@@ -564,17 +560,23 @@ class Simulation:
                 d2[held] = np.inf
                 if not np.isfinite(d2).any():
                     raise ValueError(f"touch {touch_id!r}: every particle is held by an anchor")
-                k = min(self._params.touch_particles, int(np.count_nonzero(~held)))
-                particles = np.lexsort((np.arange(d2.shape[0]), d2))[:k].astype(np.int32)
-                rot = _matrices(self._q[self._rank[particles]])
-                offsets = np.einsum("kji,kj->ki", rot, p - x[particles])
-                goals, shares = np.zeros((k, 3)), np.ones(k)
+                particles, offsets, goals, shares = self._grab_nearest(p, x, d2, int(np.count_nonzero(~held)))
         anchor_rest = np.mean(self._rest_model[particles] + offsets - goals, axis=0)
         state = TouchState(touch_id=touch_id, particles=particles, offsets=offsets,
                            anchor_rest=anchor_rest, target=p.copy(), goals=goals, shares=shares)
         self._touches[touch_id] = state
         self._links_dirty = True
         return state
+
+    def _grab_nearest(self, p: np.ndarray, x: np.ndarray, d2: np.ndarray, available: int):
+        """(particles, offsets, goals, shares) of a grab of the ``touch_particles`` particles
+        nearest ``p`` (at most ``available``; ``d2`` their squared distances, ties: lower
+        index), each linked at the touched point."""
+        k = min(self._params.touch_particles, available)
+        order = np.lexsort((np.arange(d2.shape[0]), d2))[:k].astype(np.int32)
+        rot = _matrices(self._q[self._rank[order]])
+        offsets = np.einsum("kji,kj->ki", rot, p - x[order])  # R_jᵀ (p - x_j)
+        return order, offsets, np.zeros((k, 3)), np.ones(k)
 
     def _grab_ball(self, p: np.ndarray, x: np.ndarray, distance: np.ndarray):
         """(particles, offsets, goals, shares) of a grab of the voxels within
