@@ -113,6 +113,12 @@ def test_a_probe_presses_into_the_tissue_leaves_it_on_retract_and_ends_on_delete
     wire.publish(ProbeCommand(PROBE_DELETE, "press", 0))
     ros.spin_until(lambda: node.stats()["probes"] == 0, what="the probe to end")
     wire.force("press/0", after=start_at, until=lambda f: np.linalg.norm(f) == 0.0, what="the last zero")
+    # what was published up to the delete may still be on its way (the retract's zeros came every
+    # frame, and one of them can satisfy the wait above): let two frames pass, then count
+    frames = node.stats()["frames"]
+    ros.spin_until(lambda: node.stats()["frames"] >= frames + 2, what="two frames")
+    last = [force for name, force in map(probes.probe_force_from_msg, wire.forces.messages) if name == "press/0"][-1]
+    assert np.linalg.norm(last) == 0.0
     count = len(wire.forces)
     frames = node.stats()["frames"]
     ros.spin_until(lambda: node.stats()["frames"] >= frames + 3, what="three more frames")
